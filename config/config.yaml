@@ -1,0 +1,16 @@
+# zf3d workflow configuration; validated against config/schema.yaml (defaults live there).
+# Override on the command line: snakemake --cores 2 --config experiments=PATH results=OUT
+experiments: examples
+results: results
+
+calibrate:
+  max_image_rms_px: 1.0
+
+track2d:
+  particles: 200
+  seed: 0
+
+fuse3d:
+  gate_mm: 8.0
+  smoother:
+    enabled: true

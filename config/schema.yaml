@@ -1,0 +1,72 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: zf3d workflow configuration
+description: Validated by the Snakefile with snakemake.utils.validate; defaults are filled in here.
+type: object
+additionalProperties: false
+properties:
+  experiments:
+    description: >-
+      Experiment directories (each holding experiment.yaml), or one folder whose
+      subfolders with an experiment.yaml are experiments. A string or a list.
+    type: [string, array]
+    items: {type: string}
+    default: examples
+  results:
+    type: string
+    description: Output root; each experiment writes results/<name>/.
+    default: results
+  calibrate:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      max_image_rms_px:
+        type: number
+        default: 1.0
+        description: Images whose reprojection RMS exceeds max(this, 3 x median) are dropped.
+      max_images:
+        type: integer
+        minimum: 3
+        default: 40
+        description: At most this many board images per view are used (evenly spaced).
+  track2d:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      particles: {type: integer, minimum: 10, default: 200, description: Particles per fish.}
+      seed: {type: integer, default: 0, description: Seed of the tracker's numpy Generator.}
+      threshold: {type: number, exclusiveMinimum: 0, default: 25, description: "Foreground threshold, grey levels above or below the background."}
+      polarity: {enum: [dark, bright, auto], default: auto, description: "Fish darker or brighter than the background."}
+      min_area_px: {type: integer, minimum: 1, default: 15, description: Blobs smaller than this are noise.}
+      background_frames: {type: integer, minimum: 3, default: 60, description: Frames sampled for the median background.}
+      sigma_v_px: {type: number, exclusiveMinimum: 0, default: 3.885, description: "Std of the step length around its prediction, px (paper 4.1)."}
+      sigma_theta1_deg: {type: number, exclusiveMinimum: 0, default: 1.478, description: "Narrow turning Gaussian, deg (paper 4.1)."}
+      sigma_theta2_deg: {type: number, exclusiveMinimum: 0, default: 7.271, description: "Wide turning Gaussian, deg (paper 4.1)."}
+      theta_mix: {type: number, minimum: 0, maximum: 1, default: 0.5, description: Weight of the narrow turning Gaussian.}
+      turn_decay: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "Attenuation constant d of eq. (6)."}
+  fuse3d:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      gate_mm: {type: number, exclusiveMinimum: 0, default: 8.0, description: Largest ray-to-ray distance of a cross-view pair, mm.}
+      continuity_bonus_mm: {type: number, minimum: 0, default: 3.0, description: Cost reduction for a pairing that continues the previous frame's, mm.}
+      link_gate_mm: {type: number, exclusiveMinimum: 0, default: 25.0, description: Largest distance between a 3D track's prediction and a point, mm.}
+      max_gap_frames: {type: integer, minimum: 0, default: 15, description: Longest gap a 3D track bridges by its motion prior.}
+      smoother:
+        type: object
+        default: {}
+        additionalProperties: false
+        properties:
+          enabled: {type: boolean, default: true}
+          measurement_sigma_mm: {type: number, exclusiveMinimum: 0, default: 1.0}
+          accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: White-noise acceleration, mm/s^2.}
+          robust: {enum: [huber, cauchy, none], default: huber}
+          robust_k: {type: number, exclusiveMinimum: 0, default: 1.345}
+  export:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      figure_dpi: {type: integer, minimum: 50, default: 110}

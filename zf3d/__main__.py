@@ -1,0 +1,3 @@
+from zf3d.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,257 @@
+"""The experiment directory: the input contract of zf3d.
+
+::
+
+    EXP/
+      experiment.yaml            fish (required), fps, views, board, interfaces, world
+      videos/<view>.<mp4|avi|mkv|mov>  or  videos/<view>/  (numbered images)
+      calib/<view>/*.<png|jpg>   board images (same stem in two views = same instant)
+                                 or calib/<view>.<video>
+      detections/<view>.csv      optional external detections (frame,x,y[,major,minor,angle])
+      gt/                        optional ground truth (tracks3d.csv, tracks2d/<view>.csv)
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import jsonschema
+import yaml
+
+from zf3d.errors import Zf3dError
+
+VIDEO_EXTS = (".mp4", ".avi", ".mkv", ".mov")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".pgm", ".tif", ".tiff", ".bmp")
+BOARDS_DIR = Path(__file__).resolve().parents[2] / "calib" / "boards"
+
+
+def load_yaml(path: Path) -> dict:
+    """Read a YAML mapping, with a one-line error naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise Zf3dError(f"{path}: file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        where = f" (line {line + 1})" if line is not None else ""
+        raise Zf3dError(f"{path}: not valid YAML{where}; fix the syntax") from exc
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise Zf3dError(f"{path}: expected a mapping of keys to values, got {type(data).__name__}")
+    return data
+
+
+def schema(name: str) -> dict:
+    """A JSON schema shipped with the package (``zf3d/schemas/NAME.schema.yaml``)."""
+    text = resources.files("zf3d").joinpath(f"schemas/{name}.schema.yaml").read_text()
+    return yaml.safe_load(text)
+
+
+def validate(data: dict, schema_: dict, path: Path) -> None:
+    """Validate ``data`` against ``schema_``; raise a one-line :class:`Zf3dError`."""
+    validator = jsonschema.Draft202012Validator(schema_)
+    errors = sorted(validator.iter_errors(data), key=lambda e: list(e.path))
+    if not errors:
+        return
+    err = errors[0]
+    where = "/".join(str(p) for p in err.path) or "(top level)"
+    if err.validator == "additionalProperties":
+        allowed = sorted(err.schema.get("properties", {}))
+        raise Zf3dError(f"{path}: {err.message} at {where}; allowed keys: {', '.join(allowed)}")
+    if err.validator == "required":
+        raise Zf3dError(f"{path}: {err.message}; add it (e.g. 'fish: 5')")
+    raise Zf3dError(f"{path}: {where}: {err.message}")
+
+
+def _numbered(paths: list[Path]) -> list[Path]:
+    """Sort paths by the last number in their stem (frame_2 before frame_10)."""
+
+    def key(p: Path):
+        nums = re.findall(r"\d+", p.stem)
+        return (int(nums[-1]) if nums else -1, p.name)
+
+    return sorted(paths, key=key)
+
+
+def image_files(folder: Path) -> list[Path]:
+    """Image files of a folder in numeric order."""
+    return _numbered([p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS])
+
+
+@dataclass
+class Experiment:
+    """A validated experiment directory.
+
+    Attributes
+    ----------
+    root : Path
+        The experiment directory.
+    name : str
+        Its folder name, used for ``results/<name>/``.
+    fish : int
+        Number of fish.
+    fps : float or None
+        Frame rate from ``experiment.yaml``; None means "ask the video".
+    views : list of str
+        View names; the first defines the 3D frame.
+    config : dict
+        The validated ``experiment.yaml``.
+    """
+
+    root: Path
+    name: str
+    fish: int
+    fps: float | None
+    views: list[str]
+    config: dict = field(default_factory=dict)
+
+    @property
+    def stereo(self) -> bool:
+        return len(self.views) >= 2
+
+    def video(self, view: str) -> Path | None:
+        """The video file or image folder of ``view``, or None."""
+        vdir = self.root / "videos"
+        folder = vdir / view
+        if folder.is_dir():
+            return folder
+        for ext in VIDEO_EXTS:
+            for cand in (vdir / f"{view}{ext}", vdir / f"{view}{ext.upper()}"):
+                if cand.is_file():
+                    return cand
+        return None
+
+    def detections(self, view: str) -> Path | None:
+        p = self.root / "detections" / f"{view}.csv"
+        return p if p.is_file() else None
+
+    def calib_source(self, view: str) -> Path | None:
+        """``calib/<view>/`` (images) or ``calib/<view>.<video>``, or None."""
+        cdir = self.root / "calib"
+        if (cdir / view).is_dir():
+            return cdir / view
+        for ext in VIDEO_EXTS:
+            if (cdir / f"{view}{ext}").is_file():
+                return cdir / f"{view}{ext}"
+        return None
+
+    @property
+    def has_calibration_images(self) -> bool:
+        return all(self.calib_source(v) is not None for v in self.views)
+
+    def board(self) -> dict:
+        """The board spec, resolved from ``calib/boards/NAME.yaml`` when named."""
+        spec = dict(self.config.get("board") or {})
+        if "name" in spec:
+            path = BOARDS_DIR / f"{spec['name']}.yaml"
+            if not path.is_file():
+                known = sorted(p.stem for p in BOARDS_DIR.glob("*.yaml"))
+                raise Zf3dError(
+                    f"{self.root / 'experiment.yaml'}: board name {spec['name']!r} is not in "
+                    f"{BOARDS_DIR} (known: {', '.join(known) or 'none'})"
+                )
+            spec = {**load_yaml(path), **{k: v for k, v in spec.items() if k != "name"}}
+        missing = [k for k in ("type", "cols", "rows", "square_mm") if k not in spec]
+        if missing:
+            raise Zf3dError(
+                f"{self.root / 'experiment.yaml'}: board is missing {', '.join(missing)}; "
+                "give e.g. board: {type: checkerboard, cols: 9, rows: 6, square_mm: 20}"
+            )
+        return spec
+
+    @property
+    def gt_dir(self) -> Path:
+        return self.root / "gt"
+
+
+def load_experiment(path: str | Path) -> Experiment:
+    """Read and validate an experiment directory.
+
+    Parameters
+    ----------
+    path : str or Path
+        The experiment directory (or its ``experiment.yaml``).
+
+    Raises
+    ------
+    Zf3dError
+        Missing ``experiment.yaml`` or ``fish``, unknown keys, wrong types, views without
+        input.
+    """
+    root = Path(path)
+    if root.name == "experiment.yaml":
+        root = root.parent
+    ypath = root / "experiment.yaml"
+    if not root.is_dir():
+        raise Zf3dError(f"{root}: experiment directory not found")
+    if not ypath.is_file():
+        raise Zf3dError(
+            f"{ypath}: missing; every experiment directory needs an experiment.yaml "
+            "with at least 'fish: N'"
+        )
+    cfg = load_yaml(ypath)
+    validate(cfg, schema("experiment"), ypath)
+    views = cfg.get("views")
+    if not views:
+        found = set()
+        for sub in ("videos", "detections"):
+            d = root / sub
+            if d.is_dir():
+                for p in d.iterdir():
+                    if p.is_dir() or p.suffix.lower() in (*VIDEO_EXTS, ".csv"):
+                        found.add(p.stem if p.is_file() else p.name)
+        views = sorted(found)
+        if not views:
+            raise Zf3dError(
+                f"{root}: no videos/<view>.mp4, videos/<view>/ or detections/<view>.csv found; "
+                "add the recordings or list them under 'views:' in experiment.yaml"
+            )
+    exp = Experiment(
+        root=root.resolve(),
+        name=root.resolve().name,
+        fish=int(cfg["fish"]),
+        fps=float(cfg["fps"]) if "fps" in cfg else None,
+        views=list(views),
+        config=cfg,
+    )
+    for v in exp.views:
+        if exp.video(v) is None and exp.detections(v) is None:
+            raise Zf3dError(
+                f"{root / 'videos'}: no video for view {v!r}; expected videos/{v}.mp4 "
+                f"(or .avi/.mkv/.mov), a folder videos/{v}/ of images, or detections/{v}.csv"
+            )
+    return exp
+
+
+def find_experiments(spec: str | list[str]) -> list[Path]:
+    """Resolve the workflow's ``experiments:`` setting to experiment directories.
+
+    Parameters
+    ----------
+    spec : str or list of str
+        Experiment directories, or folders whose subfolders holding an
+        ``experiment.yaml`` are experiments.
+
+    Returns
+    -------
+    list of Path
+        Experiment directories, sorted within each folder; names must be unique.
+    """
+    items = [spec] if isinstance(spec, str) else list(spec)
+    found: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if (p / "experiment.yaml").is_file():
+            found.append(p)
+        elif p.is_dir():
+            found.extend(sorted(q.parent for q in p.glob("*/experiment.yaml")))
+    names = [p.resolve().name for p in found]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise Zf3dError(f"experiments: two experiment directories share the name(s) {sorted(dup)}")
+    return found

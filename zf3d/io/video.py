@@ -1,0 +1,106 @@
+"""Frame sources: a video file or a folder of numbered images, read as grayscale."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from zf3d.errors import Zf3dError
+from zf3d.io.experiment import image_files
+
+
+class FrameSource:
+    """Grayscale frames of a video file or an image folder, streamed (never all in memory).
+
+    Parameters
+    ----------
+    path : Path
+        A video file (anything OpenCV's FFmpeg backend reads) or a folder of images.
+
+    Attributes
+    ----------
+    n_frames : int
+        Number of frames.
+    size : tuple of int
+        ``(width, height)``, px.
+    fps : float or None
+        Frame rate of the video file (None for image folders).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.fps: float | None = None
+        if self.path.is_dir():
+            self._files = image_files(self.path)
+            if not self._files:
+                raise Zf3dError(f"{self.path}: no images (png, jpg, pgm, tif) in this folder")
+            first = self._read_image(self._files[0])
+            self.n_frames = len(self._files)
+            self.size = (first.shape[1], first.shape[0])
+        elif self.path.is_file():
+            self._files = None
+            cap = cv2.VideoCapture(str(self.path))
+            ok, frame = cap.read() if cap.isOpened() else (False, None)
+            if not ok:
+                cap.release()
+                raise Zf3dError(
+                    f"{self.path}: cannot read any frame (empty, truncated or an unsupported "
+                    "codec); re-encode it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4"
+                )
+            fps = cap.get(cv2.CAP_PROP_FPS)
+            self.fps = float(fps) if fps and np.isfinite(fps) and fps > 0 else None
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            cap.release()
+            self.size = (frame.shape[1], frame.shape[0])
+            # Container frame counts can be wrong; count by decoding when they look bad.
+            self.n_frames = n if n > 0 else sum(1 for _ in self)
+        else:
+            raise Zf3dError(f"{self.path}: video not found")
+
+    def _read_image(self, path: Path) -> np.ndarray:
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise Zf3dError(f"{path}: not a readable image")
+        return img
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        """Yield frames in order as (height, width) uint8 arrays."""
+        if self._files is not None:
+            for f in self._files:
+                img = self._read_image(f)
+                if (img.shape[1], img.shape[0]) != self.size:
+                    raise Zf3dError(
+                        f"{f}: image size {img.shape[1]}x{img.shape[0]} differs from the "
+                        f"first image's {self.size[0]}x{self.size[1]}"
+                    )
+                yield img
+            return
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                yield frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        finally:
+            cap.release()
+
+    def sample(self, n: int) -> np.ndarray:
+        """``n`` frames evenly spaced over the source, shape (n, height, width) uint8."""
+        n = max(1, min(n, self.n_frames))
+        wanted = set(np.linspace(0, self.n_frames - 1, n).round().astype(int).tolist())
+        if self._files is not None:
+            return np.stack([self._read_image(self._files[i]) for i in sorted(wanted)])
+        out = []
+        for i, frame in enumerate(self):
+            if i in wanted:
+                out.append(frame)
+        if not out:
+            raise Zf3dError(f"{self.path}: no frames could be decoded")
+        return np.stack(out)

@@ -1,0 +1,54 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: experiment.yaml
+description: One recording. Paths are relative to the experiment directory.
+type: object
+additionalProperties: false
+required: [fish]
+properties:
+  fish:
+    type: integer
+    minimum: 1
+    description: Number of fish in the tank (identities are never created beyond it).
+  fps:
+    type: number
+    exclusiveMinimum: 0
+    description: Frame rate, 1/s. Default, the video's own.
+  views:
+    type: array
+    items: {type: string, pattern: "^[A-Za-z0-9_-]+$"}
+    minItems: 1
+    uniqueItems: true
+    description: View names in order (the first one defines the 3D frame). Default, the names found in videos/.
+  board:
+    type: object
+    additionalProperties: false
+    properties:
+      name: {type: string, description: "A board defined in calib/boards/NAME.yaml of the project."}
+      type: {enum: [checkerboard, charuco]}
+      cols: {type: integer, minimum: 2}
+      rows: {type: integer, minimum: 2}
+      square_mm: {type: number, exclusiveMinimum: 0}
+      marker_mm: {type: number, exclusiveMinimum: 0}
+      dictionary: {type: string}
+  interfaces:
+    type: object
+    description: Flat refracting interfaces per view (used by later stages).
+    additionalProperties:
+      type: object
+      additionalProperties: false
+      properties:
+        point: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+        normal: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+        n_outer: {type: number, default: 1.0}
+        n_inner: {type: number, default: 1.333}
+        glass_mm: {type: number, minimum: 0, default: 0}
+  world:
+    type: object
+    description: World reference (pixel <-> world points per view).
+  tank_mm:
+    type: array
+    items: {type: number, exclusiveMinimum: 0}
+    minItems: 3
+    maxItems: 3
+    description: Tank size (x, y, z) in mm, informational.
+  notes: {type: string}
