@@ -14,3 +14,6 @@ fuse3d:
   gate_mm: 8.0
   smoother:
     enabled: true
+
+evaluate:
+  threshold_mm: 10.0

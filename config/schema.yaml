@@ -15,6 +15,9 @@ properties:
     type: string
     description: Output root; each experiment writes results/<name>/.
     default: results
+  outdir:
+    type: string
+    description: Used by `zf3d run`; a single experiment writes straight into this folder.
   calibrate:
     type: object
     default: {}
@@ -70,3 +73,10 @@ properties:
     additionalProperties: false
     properties:
       figure_dpi: {type: integer, minimum: 50, default: 110}
+  evaluate:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      threshold_mm: {type: number, exclusiveMinimum: 0, default: 10.0, description: 3D matching distance, mm.}
+      threshold_px: {type: number, exclusiveMinimum: 0, default: 5.0, description: 2D matching distance, px.}

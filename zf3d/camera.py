@@ -107,9 +107,11 @@ class Camera:
         if ok.any():
             # Iterative undistortion; more iterations than the default for strong lenses.
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-            und = cv2.undistortPointsIter(
-                px[ok].reshape(-1, 1, 2), self.K, self.dist, None, None, crit
-            )
+            src = px[ok].reshape(-1, 1, 2)
+            if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4
+                und = cv2.undistortPointsIter(src, self.K, self.dist, None, None, crit)
+            else:  # OpenCV 5 folded the criteria into undistortPoints
+                und = cv2.undistortPoints(src, self.K, self.dist, None, None, criteria=crit)
             out[ok] = und.reshape(-1, 2)
         return out
 

@@ -1,0 +1,61 @@
+import numpy as np
+import pandas as pd
+import pytest
+
+from zf3d.evaluate import evaluate, format_table
+
+
+def _tracks(n_frames=10, n_ids=2, dims=3, offset=0.0, swap_at=None):
+    rows = []
+    for f in range(n_frames):
+        for i in range(n_ids):
+            pid = i
+            if swap_at is not None and f >= swap_at:
+                pid = (i + 1) % n_ids
+            pos = [100.0 * i + offset, 0.0, 0.0][:dims]
+            rows.append({"frame": f, "id": pid, **dict(zip("xyz", pos, strict=False))})
+    return pd.DataFrame(rows)
+
+
+def test_perfect_result():
+    gt = _tracks()
+    m = evaluate(gt, gt, threshold=10)
+    assert m["mota"] == 1.0 and m["idf1"] == 1.0 and m["num_switches"] == 0
+    assert m["dims"] == 3 and m["motp"] == 0.0
+
+
+def test_motp_is_a_distance_not_a_squared_distance():
+    gt = _tracks()
+    m = evaluate(_tracks(offset=3.0), gt, threshold=10)
+    assert m["motp"] == pytest.approx(3.0)  # squared would be 9
+
+
+def test_beyond_threshold_is_miss_and_false_positive():
+    gt = _tracks(n_frames=4, n_ids=1)
+    m = evaluate(_tracks(n_frames=4, n_ids=1, offset=11.0), gt, threshold=10)
+    assert m["num_misses"] == 4 and m["num_false_positives"] == 4
+    assert m["mota"] == pytest.approx(-1.0)
+
+
+def test_identity_swap_counts_switches():
+    gt = _tracks(n_frames=10)
+    m = evaluate(_tracks(n_frames=10, swap_at=5), gt, threshold=10)
+    assert m["num_switches"] == 2
+    assert m["idf1"] == pytest.approx(0.5)
+    assert m["mota"] == pytest.approx(1 - 2 / 20)
+
+
+def test_2d_when_no_z_and_frames_gt():
+    gt = _tracks(n_frames=5, dims=2)
+    res = pd.concat([gt, gt.assign(frame=gt["frame"] + 100)])
+    assert evaluate(res, gt, threshold=1, frames="gt")["num_false_positives"] == 0
+    assert evaluate(res, gt, threshold=1)["num_false_positives"] == 10
+    text = format_table(evaluate(gt, gt, 1))
+    assert "MOTA" in text and "IDF1" in text
+
+
+def test_nan_positions_are_ignored():
+    gt = _tracks(n_frames=3, n_ids=1)
+    res = gt.copy()
+    res.loc[0, "x"] = np.nan
+    assert evaluate(res, gt, 5)["num_misses"] == 1

@@ -1,0 +1,99 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from zf3d.cli import main
+from zf3d.errors import Zf3dError
+from zf3d.io.experiment import find_experiments, load_experiment
+from zf3d.io.video import FrameSource
+
+
+def _video(path, n=3, size=(32, 24)):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, size, False)
+    for i in range(n):
+        w.write(np.full(size[::-1], 10 * i, np.uint8))
+    w.release()
+
+
+def _exp(tmp_path, text="fish: 3\n", views=("top", "front"), n=3):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    (tmp_path / "experiment.yaml").write_text(text)
+    for v in views:
+        _video(tmp_path / "videos" / f"{v}.mp4", n=n)
+    return tmp_path
+
+
+def test_views_default_to_videos_found(tmp_path):
+    exp = load_experiment(_exp(tmp_path))
+    assert exp.views == ["front", "top"] and exp.fish == 3 and exp.stereo
+    assert exp.video("top").name == "top.mp4"
+
+
+def test_missing_yaml_and_fish(tmp_path):
+    with pytest.raises(Zf3dError, match="experiment.yaml: missing"):
+        load_experiment(tmp_path)
+    _exp(tmp_path, text="fps: 30\n")
+    with pytest.raises(Zf3dError, match="'fish' is a required property"):
+        load_experiment(tmp_path)
+
+
+def test_unknown_key_and_wrong_type(tmp_path):
+    _exp(tmp_path, text="fish: 3\nfihs: 2\n")
+    with pytest.raises(Zf3dError, match="fihs.*allowed keys"):
+        load_experiment(tmp_path)
+    (tmp_path / "experiment.yaml").write_text("fish: three\n")
+    with pytest.raises(Zf3dError, match="fish: 'three' is not of type 'integer'"):
+        load_experiment(tmp_path)
+
+
+def test_declared_view_without_video(tmp_path):
+    _exp(tmp_path, text="fish: 2\nviews: [top, side]\n")
+    with pytest.raises(Zf3dError, match="no video for view 'side'"):
+        load_experiment(tmp_path)
+
+
+def test_image_folder_source(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for i in (10, 2, 1):
+        cv2.imwrite(str(d / f"frame_{i}.png"), np.full((8, 9), i, np.uint8))
+    src = FrameSource(d)
+    assert len(src) == 3 and src.size == (9, 8)
+    assert [int(f[0, 0]) for f in src] == [1, 2, 10]
+
+
+def test_empty_video_is_a_clear_error(tmp_path):
+    bad = tmp_path / "top.mp4"
+    bad.write_bytes(b"")
+    with pytest.raises(Zf3dError, match="cannot read any frame"):
+        FrameSource(bad)
+
+
+def test_find_experiments_in_folder(tmp_path):
+    for name in ("b", "a"):
+        _exp(tmp_path / name)
+    (tmp_path / "not_an_experiment").mkdir()
+    assert [p.name for p in find_experiments(str(tmp_path))] == ["a", "b"]
+
+
+def test_cli_reports_one_line_and_exit_2(tmp_path, capsys):
+    _exp(tmp_path, views=("top",), n=3)
+    _video(tmp_path / "videos" / "front.mp4", n=5)
+    out = tmp_path / "out"
+    rc = main(["track2d", str(tmp_path), "--view", "top", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert "different frame counts" in err[-1] and "front.mp4: 5" in err[-1]
+    assert not out.exists()  # nothing half-written
+
+
+def test_cli_evaluate_writes_json(tmp_path, capsys):
+    table = tmp_path / "t.csv"
+    table.write_text("frame,id,x,y,z\n0,0,1,2,3\n1,0,1,2,3\n")
+    rc = main(["evaluate", str(table), str(table), "--threshold", "10", "--json", str(tmp_path / "m.json")])
+    assert rc == 0
+    assert "MOTA" in capsys.readouterr().out
+    assert json.loads((tmp_path / "m.json").read_text())["mota"] == 1.0

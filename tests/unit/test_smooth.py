@@ -1,0 +1,37 @@
+import numpy as np
+
+from zf3d.smooth import smooth_track
+
+
+def _truth(n=240, fps=30.0):
+    t = np.arange(n) / fps
+    return np.column_stack([60 * np.sin(t), 40 * np.cos(0.7 * t), 550 + 10 * t])
+
+
+def test_smoother_reduces_noise_and_bridges_gaps():
+    rng = np.random.default_rng(0)
+    true = _truth()
+    meas = true + rng.normal(0, 1.0, true.shape)
+    meas[100:110] = np.nan
+    res = smooth_track(meas, 30.0, measurement_sigma_mm=1.0, accel_sigma_mm_s2=500.0)
+    err = np.linalg.norm(res.positions - true, axis=1)
+    raw = np.linalg.norm(meas - true, axis=1)
+    assert np.median(err) < 0.8 * np.nanmedian(raw)
+    assert err[100:110].max() < 3.0  # the gap is bridged by the motion prior
+    # Covariance grows inside the gap.
+    assert res.sigma[105] > 2 * np.median(res.sigma)
+    # Velocities in mm/s match the truth's derivative.
+    v_true = np.gradient(true, 1 / 30.0, axis=0)
+    assert np.median(np.linalg.norm(res.velocities - v_true, axis=1)) < 15.0
+
+
+def test_robust_noise_limits_an_outlier():
+    rng = np.random.default_rng(1)
+    true = _truth(n=120)
+    meas = true + rng.normal(0, 0.5, true.shape)
+    meas[60] += [60.0, 0, 0]
+    huber = smooth_track(meas, 30.0, robust="huber", accel_sigma_mm_s2=500.0)
+    plain = smooth_track(meas, 30.0, robust="none", accel_sigma_mm_s2=500.0)
+    e_h = np.linalg.norm(huber.positions[60] - true[60])
+    e_p = np.linalg.norm(plain.positions[60] - true[60])
+    assert e_h < 0.5 * e_p

@@ -1,0 +1,14 @@
+rule calibrate:
+    input:
+        exp=lambda w: f"{wf.exp_dir(TARGETS[w.out])}/experiment.yaml",
+        boards=lambda w: wf.calib_inputs(TARGETS[w.out]),
+    output:
+        "{out}/calibration.yaml",
+        "{out}/calibration_qc.png",
+    params:
+        exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        cfg=wf.json_arg(config["calibrate"]),
+    log:
+        "{out}/logs/calibrate.log",
+    shell:
+        "zf3d calibrate {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"

@@ -1,0 +1,14 @@
+rule fuse3d:
+    input:
+        calibration="{out}/calibration.yaml",
+        tracks=lambda w: [f"{w.out}/tracks2d/{v}.csv" for v in TARGETS[w.out].exp.views],
+    output:
+        "{out}/tracks3d.csv",
+        "{out}/tracks3d.meta.yaml",
+    params:
+        exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        cfg=wf.json_arg(config["fuse3d"]),
+    log:
+        "{out}/logs/fuse3d.log",
+    shell:
+        "zf3d fuse3d {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"

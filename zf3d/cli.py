@@ -1,0 +1,404 @@
+"""The ``zf3d`` command line: one subcommand per pipeline stage, plus ``run`` for all.
+
+All file I/O of the stages happens here (and in :mod:`zf3d.io`); the stage modules are
+pure. Errors of the user's input end in one line on stderr and exit status 2, and no
+partial output files (every file is written atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from zf3d import __version__
+from zf3d.errors import Zf3dError
+
+log = logging.getLogger("zf3d")
+
+
+# -- helpers --------------------------------------------------------------------------------
+def _setup_logging(logfile: str | None, verbose: bool = False) -> None:
+    root = logging.getLogger()
+    root.handlers.clear()
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S")
+    console = logging.StreamHandler(sys.stderr)
+    console.setFormatter(fmt)
+    root.addHandler(console)
+    if logfile:
+        Path(logfile).parent.mkdir(parents=True, exist_ok=True)
+        fh = logging.FileHandler(logfile, mode="w")
+        fh.setFormatter(fmt)
+        root.addHandler(fh)
+    for noisy in ("matplotlib", "PIL"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _params(text: str | None) -> dict:
+    """``--params``: inline JSON, or a path to a YAML / JSON file."""
+    if not text:
+        return {}
+    if os.path.isfile(text):
+        data = yaml.safe_load(Path(text).read_text())
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise Zf3dError(f"--params: not JSON and not a file: {text[:60]!r} ({exc})") from exc
+    if not isinstance(data, dict):
+        raise Zf3dError(f"--params: expected a mapping, got {type(data).__name__}")
+    return data
+
+
+def _fps(exp, sources) -> float:
+    if exp.fps:
+        return exp.fps
+    for src in sources:
+        if src.fps:
+            return src.fps
+    raise Zf3dError(
+        f"{exp.root / 'experiment.yaml'}: no frame rate; add 'fps: 30' (the videos do not say)"
+    )
+
+
+def _check_frame_counts(exp) -> None:
+    from zf3d.io.video import FrameSource
+
+    counts = {}
+    for v in exp.views:
+        p = exp.video(v)
+        if p is not None:
+            counts[v] = (FrameSource(p).n_frames, p)
+    if len({c for c, _ in counts.values()}) > 1:
+        desc = ", ".join(f"{p.name}: {c}" for c, p in counts.values())
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: views have different frame counts ({desc}); "
+            "the views of an experiment must be synchronised recordings of equal length"
+        )
+
+
+# -- subcommands ----------------------------------------------------------------------------
+def cmd_synth(a) -> None:
+    from zf3d.synth import make_experiment
+
+    out = make_experiment(
+        a.out,
+        fish=a.fish,
+        frames=a.frames,
+        mono=a.mono,
+        seed=a.seed,
+        image_size=(a.width, a.height),
+        fps=a.fps,
+    )
+    log.info("synthetic experiment written to %s", out)
+
+
+def cmd_calibrate(a) -> None:
+    from zf3d.io.calibration import read_calibration, write_calibration
+    from zf3d.io.experiment import load_experiment
+
+    exp = load_experiment(a.experiment)
+    out = Path(a.out)
+    given = exp.root / "calibration.yaml"
+    if given.is_file():
+        group = read_calibration(given)
+        group = group.subset(exp.views)
+        write_calibration(group, out / "calibration.yaml", extra={"source": str(given)})
+        _placeholder_qc(out / "calibration_qc.png", f"calibration taken from {given}")
+        log.info("calibration copied from %s", given)
+        return
+    from zf3d import calibrate
+
+    result = calibrate.calibrate(exp, _params(a.params))
+    write_calibration(result.group, out / "calibration.yaml", extra=result.extra)
+    calibrate.qc_figure(result, out / "calibration_qc.png")
+    for name, info in result.extra.get("cameras", {}).items():
+        log.info("camera %s: RMS %.3f px over %s images", name, info.get("rms_px", np.nan), info.get("n_images"))
+    if "stereo" in result.extra:
+        log.info("stereo RMS %.3f px", result.extra["stereo"].get("rms_px", np.nan))
+    log.info("wrote %s", out / "calibration.yaml")
+
+
+def _placeholder_qc(path: Path, text: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from zf3d.io.tables import atomic_path
+
+    fig, ax = plt.subplots(figsize=(5, 1.5))
+    ax.axis("off")
+    ax.text(0.5, 0.5, text, ha="center", va="center", wrap=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def cmd_track2d(a) -> None:
+    from zf3d import track2d
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import write_table
+    from zf3d.io.video import FrameSource
+
+    exp = load_experiment(a.experiment)
+    if a.view not in exp.views:
+        raise Zf3dError(f"{exp.root / 'experiment.yaml'}: no view {a.view!r} (views: {exp.views})")
+    path = exp.video(a.view)
+    if path is None:
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: view {a.view!r} has only external detections "
+            f"({exp.detections(a.view)}); tracking them is not implemented yet, add videos/{a.view}.mp4"
+        )
+    _check_frame_counts(exp)
+    src = FrameSource(path)
+    t0 = time.perf_counter()
+    tracks = track2d.track_source(src, exp.fish, _params(a.params))
+    dt = time.perf_counter() - t0
+    out = Path(a.out) / "tracks2d" / f"{a.view}.csv"
+    write_table(tracks, out)
+    log.info(
+        "%s: %d frames, %d fish, %.1f frames/s -> %s", a.view, src.n_frames, exp.fish, src.n_frames / dt, out
+    )
+
+
+def cmd_fuse3d(a) -> None:
+    from zf3d.fuse3d import fuse
+    from zf3d.io.calibration import read_calibration
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import TRACKS2D_COLUMNS, atomic_path, read_table, write_table
+    from zf3d.io.video import FrameSource
+
+    exp = load_experiment(a.experiment)
+    out = Path(a.out)
+    calib_path = Path(a.calibration) if a.calibration else out / "calibration.yaml"
+    group = read_calibration(calib_path).subset(exp.views)
+    tdir = Path(a.tracks2d) if a.tracks2d else out / "tracks2d"
+    tracks = {v: read_table(tdir / f"{v}.csv", TRACKS2D_COLUMNS) for v in exp.views}
+    fps = _fps(exp, [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)])
+    res = fuse(group, tracks, exp.fish, fps, _params(a.params))
+    write_table(res, out / "tracks3d.csv")
+    meta = {
+        "file": "tracks3d.csv",
+        "frame": group.world,
+        "frame_description": (
+            f"origin at the optical centre of camera {group.names[0]!r}, OpenCV axes "
+            "(x right, y down, z forward along its optical axis)"
+            if group.world.startswith("camera:")
+            else group.world
+        ),
+        "units": {
+            "x,y,z": "mm",
+            "vx,vy,vz": "mm/s",
+            "sigma_mm": "mm",
+            "reproj_px": "px",
+            "ray_mm": "mm",
+        },
+        "columns": {
+            "frame": "0-based frame index",
+            "id": f"fish identity, 0..{exp.fish - 1}",
+            "n_views": "views of the raw measurement (0 = bridged by the motion prior)",
+            "sigma_mm": "smoother position standard deviation",
+            "reproj_px": "mean reprojection error of the raw triangulated point",
+            "ray_mm": "distance between the paired back-projected rays",
+        },
+        "fps": fps,
+        "fish": exp.fish,
+        "views": exp.views,
+        "calibration": str(calib_path),
+    }
+    with atomic_path(out / "tracks3d.meta.yaml") as tmp:
+        tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
+    log.info("wrote %s (%d rows)", out / "tracks3d.csv", len(res))
+
+
+def cmd_export(a) -> None:
+    from zf3d.export import summarize, trajectory_figure
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import TRACKS2D_COLUMNS, TRACKS3D_COLUMNS, read_table, write_table
+    from zf3d.io.video import FrameSource
+
+    p = _params(a.params)
+    exp = load_experiment(a.experiment)
+    out = Path(a.out)
+    sources = [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)]
+    fps = _fps(exp, sources)
+    n_frames = max((s.n_frames for s in sources), default=0)
+    if exp.stereo:
+        tracks = read_table(out / "tracks3d.csv", TRACKS3D_COLUMNS)
+        dims, unit = ["x", "y", "z"], "mm"
+        summary = summarize(tracks, n_frames, fps, dims).assign(view="3d")
+    else:
+        parts = []
+        for v in exp.views:
+            t = read_table(out / "tracks2d" / f"{v}.csv", TRACKS2D_COLUMNS)
+            parts.append(summarize(t, n_frames, fps, ["x", "y"]).assign(view=v))
+        tracks = read_table(out / "tracks2d" / f"{exp.views[0]}.csv", TRACKS2D_COLUMNS)
+        dims, unit = ["x", "y"], "px"
+        summary = parts[0] if len(parts) == 1 else __import__("pandas").concat(parts)
+    write_table(summary, out / "summary.csv")
+    trajectory_figure(tracks, out / "trajectories.png", dims, unit, dpi=int(p.get("figure_dpi", 110)))
+    cov = summary["coverage"].mean() if len(summary) else 0.0
+    log.info(
+        "summary %s: %d fish expected, %d ids, %d frames, mean coverage %.1f %%",
+        exp.name,
+        exp.fish,
+        summary["id"].nunique() if len(summary) else 0,
+        n_frames,
+        100 * cov,
+    )
+
+
+def _write_json(obj: dict, path: Path) -> None:
+    from zf3d.io.tables import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2))
+
+
+def cmd_evaluate(a) -> None:
+    from zf3d.evaluate import evaluate, format_table
+    from zf3d.io.tables import read_table
+
+    res = read_table(a.result, ["frame", "id", "x", "y"])
+    gt = read_table(a.gt, ["frame", "id", "x", "y"])
+    metrics = evaluate(res, gt, a.threshold, frames=a.frames)
+    print(format_table(metrics))
+    if a.json:
+        _write_json({"result": str(a.result), "gt": str(a.gt), **metrics}, Path(a.json))
+
+
+def cmd_evaluate_experiment(a) -> None:
+    from zf3d.evaluate import evaluate, format_table
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import read_table
+
+    p = _params(a.params)
+    exp = load_experiment(a.experiment)
+    out = Path(a.out)
+    report = {}
+    if exp.stereo:
+        res = read_table(out / "tracks3d.csv", ["frame", "id", "x", "y", "z"])
+        gt = read_table(exp.gt_dir / "tracks3d.csv", ["frame", "id", "x", "y", "z"])
+        report["3d"] = evaluate(res, gt, float(p.get("threshold_mm", 10.0)))
+        log.info("3D (threshold %.1f mm):\n%s", report["3d"]["threshold"], format_table(report["3d"]))
+    else:
+        for v in exp.views:
+            res = read_table(out / "tracks2d" / f"{v}.csv", ["frame", "id", "x", "y"])
+            gt = read_table(exp.gt_dir / "tracks2d" / f"{v}.csv", ["frame", "id", "x", "y"])
+            report[v] = evaluate(res, gt, float(p.get("threshold_px", 5.0)))
+            log.info("%s (threshold %.1f px):\n%s", v, report[v]["threshold"], format_table(report[v]))
+    _write_json(report, out / "evaluation.json")
+
+
+def cmd_run(a) -> None:
+    from zf3d.io.experiment import load_experiment
+
+    exp = load_experiment(a.experiment)
+    snakefile = Path(__file__).resolve().parents[1] / "Snakefile"
+    if not snakefile.is_file():
+        raise Zf3dError(
+            f"{snakefile}: the workflow is not next to the package; install zf3d from its "
+            "repository with pip install -e ."
+        )
+    out = Path(a.out).resolve()
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "--snakefile",
+        str(snakefile),
+        "--cores",
+        str(a.cores),
+        "--config",
+        f"experiments={exp.root}",
+        f"outdir={out}",
+    ]
+    if a.configfile:
+        cmd[4:4] = ["--configfile", str(Path(a.configfile).resolve())]
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    log.info("running: %s", " ".join(cmd))
+    rc = subprocess.call(cmd, env=env)
+    if rc != 0:
+        raise Zf3dError(f"snakemake failed (exit {rc}) for {exp.root}; see the logs in {out}/logs")
+
+
+# -- parser ---------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="zf3d", description="Track zebrafish in 2D and 3D.")
+    ap.add_argument("--version", action="version", version=f"zf3d {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def stage(name, func, help_, exp=True, out=True):
+        p = sub.add_parser(name, help=help_, description=help_)
+        if exp:
+            p.add_argument("experiment", help="experiment directory (holding experiment.yaml)")
+        if out:
+            p.add_argument("--out", required=True, help="results folder of this experiment")
+        p.add_argument("--log", help="also write the log to this file")
+        p.add_argument("-v", "--verbose", action="store_true")
+        p.set_defaults(func=func)
+        return p
+
+    p = stage("synth", cmd_synth, "write a synthetic experiment (videos, board images, truth)", exp=False, out=False)
+    p.add_argument("out", help="experiment directory to create")
+    p.add_argument("--fish", type=int, default=5)
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--mono", action="store_true", help="top view only")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=512)
+    p.add_argument("--fps", type=float, default=30.0)
+
+    for name, func, help_ in [
+        ("calibrate", cmd_calibrate, "calibrate the cameras from board images -> OUT/calibration.yaml"),
+        ("export", cmd_export, "summary table and trajectory figure -> OUT/summary.csv"),
+        ("evaluate-experiment", cmd_evaluate_experiment, "score OUT's tracks against EXP/gt -> OUT/evaluation.json"),
+    ]:
+        p = stage(name, func, help_)
+        p.add_argument("--params", help="the stage's config section, as JSON or a YAML file")
+
+    p = stage("track2d", cmd_track2d, "track one view with the particle filter -> OUT/tracks2d/VIEW.csv")
+    p.add_argument("--view", required=True)
+    p.add_argument("--params", help="the track2d config section, as JSON or a YAML file")
+
+    p = stage("fuse3d", cmd_fuse3d, "associate views, triangulate, link, smooth -> OUT/tracks3d.csv")
+    p.add_argument("--params", help="the fuse3d config section, as JSON or a YAML file")
+    p.add_argument("--calibration", help="calibration.yaml (default OUT/calibration.yaml)")
+    p.add_argument("--tracks2d", help="folder of VIEW.csv 2D tracks (default OUT/tracks2d)")
+
+    p = stage("evaluate", cmd_evaluate, "CLEAR-MOT and identity metrics of RESULT against GT", exp=False, out=False)
+    p.add_argument("result")
+    p.add_argument("gt")
+    p.add_argument("--threshold", type=float, required=True, help="match distance (mm in 3D, px in 2D)")
+    p.add_argument("--json", help="also write the metrics to this JSON file")
+    p.add_argument("--frames", choices=["all", "gt"], default="all", help="score all frames or only the truth's")
+
+    p = stage("run", cmd_run, "every stage for one experiment, through Snakemake")
+    p.add_argument("--cores", type=int, default=2)
+    p.add_argument("--configfile", help="workflow config (default: the repository's config/config.yaml)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging(getattr(args, "log", None), getattr(args, "verbose", False))
+    try:
+        args.func(args)
+    except Zf3dError as exc:
+        root = logging.getLogger()
+        root.handlers = [h for h in root.handlers if isinstance(h, logging.FileHandler)]
+        log.error("%s", exc)  # into the rule's log file; the console gets one line below
+        print(f"zf3d {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

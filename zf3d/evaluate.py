@@ -1,0 +1,123 @@
+"""CLEAR-MOT and identity metrics of a result table against ground truth (py-motmetrics).
+
+Both tables have ``frame, id`` and positions ``x, y`` (2D, px) or ``x, y, z`` (3D, mm), in
+the same frame and units; a point matches a truth point when their Euclidean distance is
+below the threshold.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import motmetrics as mm
+import numpy as np
+import pandas as pd
+
+from zf3d.errors import Zf3dError
+
+log = logging.getLogger(__name__)
+
+METRICS = {
+    "mota": "MOTA",
+    "motp": "MOTP",
+    "idf1": "IDF1",
+    "num_switches": "IDs",
+    "mostly_tracked": "MT",
+    "mostly_lost": "ML",
+    "num_false_positives": "FP",
+    "num_misses": "FN",
+    "num_fragmentations": "Frag",
+    "precision": "Prec",
+    "recall": "Rec",
+    "num_frames": "frames",
+    "num_unique_objects": "GT ids",
+}
+
+
+def position_columns(result: pd.DataFrame, gt: pd.DataFrame) -> list[str]:
+    """``["x", "y", "z"]`` when both tables have ``z``, else ``["x", "y"]``."""
+    return ["x", "y", "z"] if "z" in result.columns and "z" in gt.columns else ["x", "y"]
+
+
+def accumulate(
+    result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: str = "all"
+) -> mm.MOTAccumulator:
+    """Build a motmetrics accumulator frame by frame.
+
+    Parameters
+    ----------
+    result, gt : DataFrame
+        Columns ``frame, id`` and the position columns; rows with NaN positions are ignored.
+    threshold : float
+        Largest matching distance, in the tables' units (mm or px).
+    frames : {"all", "gt"}
+        Score every frame of either table, or only the frames the truth has (for references
+        with gaps, e.g. crossings left out).
+    """
+    if threshold <= 0:
+        raise Zf3dError(f"--threshold must be positive, got {threshold}")
+    cols = position_columns(result, gt)
+    result = result.dropna(subset=cols)
+    gt = gt.dropna(subset=cols)
+    acc = mm.MOTAccumulator(auto_id=False)
+    all_frames = np.union1d(gt["frame"].unique(), result["frame"].unique())
+    if frames == "gt":
+        all_frames = np.unique(gt["frame"])
+    gt_by = dict(tuple(gt.groupby("frame")))
+    res_by = dict(tuple(result.groupby("frame")))
+    empty = pd.DataFrame(columns=["id", *cols])
+    for f in all_frames:
+        g = gt_by.get(f, empty)
+        r = res_by.get(f, empty)
+        # norm2squared_matrix returns squared distances (NaN beyond max_d2): take the root
+        # so MOTP is in the tables' units.
+        d2 = mm.distances.norm2squared_matrix(
+            g[cols].to_numpy(float), r[cols].to_numpy(float), max_d2=threshold**2
+        )
+        acc.update(g["id"].to_numpy(), r["id"].to_numpy(), np.sqrt(d2), frameid=int(f))
+    return acc
+
+
+def evaluate(
+    result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: str = "all"
+) -> dict:
+    """Compute MOTA, MOTP, IDF1, ID switches, MT, ML, FP, FN and more.
+
+    Returns
+    -------
+    dict
+        Metric name (``mota``, ``idf1``, ``num_switches``, ...) to value; plus ``dims``
+        (2 or 3) and ``threshold``. MOTP is the mean distance of matches (mm or px).
+    """
+    acc = accumulate(result, gt, threshold, frames=frames)
+    mh = mm.metrics.create()
+    summary = mh.compute(acc, metrics=list(METRICS), name="result")
+    out = {k: _plain(summary.loc["result", k]) for k in METRICS}
+    out["dims"] = len(position_columns(result, gt))
+    out["threshold"] = float(threshold)
+    return out
+
+
+def _plain(v):
+    v = v.item() if hasattr(v, "item") else v
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v
+
+
+def format_table(metrics: dict) -> str:
+    """A two-line text table of the metrics, in the usual MOT order."""
+    heads, vals = [], []
+    for k, label in METRICS.items():
+        v = metrics.get(k)
+        heads.append(label)
+        if v is None:
+            vals.append("-")
+        elif isinstance(v, float):
+            vals.append(f"{v:.3f}" if k != "motp" else f"{v:.2f}")
+        else:
+            vals.append(str(v))
+    widths = [max(len(h), len(v)) for h, v in zip(heads, vals, strict=True)]
+    line1 = "  ".join(h.rjust(w) for h, w in zip(heads, widths, strict=True))
+    line2 = "  ".join(v.rjust(w) for v, w in zip(vals, widths, strict=True))
+    return f"{line1}\n{line2}"

@@ -1,0 +1,150 @@
+"""Factor-graph smoothing of 3D tracks with GTSAM (the only module that imports gtsam).
+
+Per fish, one position ``x_k`` (``Point3``, mm) and one velocity ``v_k`` (``Point3``, mm/s)
+per frame. Factors, in the order of GTSAM's examples:
+
+- noise models: robust (Huber / Cauchy) isotropic noise on measurements, so a wrong
+  cross-view association pulls little; a white-noise-acceleration motion model;
+- graph: a prior on each triangulated point; a constant-velocity motion factor between
+  consecutive frames (``x_{k+1} = x_k + v_k dt``, ``v_{k+1} = v_k``, with the exact
+  discrete covariance ``q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` of white acceleration noise
+  of spectral density ``q``), so gaps are bridged by the motion prior;
+- initial values: measurements interpolated over gaps, finite-difference velocities;
+- optimizer: Levenberg-Marquardt; marginal covariances of the positions.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import V, X
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SmoothResult:
+    """Smoothed track of one fish over consecutive frames.
+
+    Attributes
+    ----------
+    positions : ndarray, shape (n_frames, 3)
+        mm.
+    velocities : ndarray, shape (n_frames, 3)
+        mm/s.
+    sigma : ndarray, shape (n_frames,)
+        sqrt of the mean marginal position variance, mm (NaN if not computed).
+    """
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    sigma: np.ndarray
+
+
+def _motion_factor(dt: float, q: float, keys: list[int]) -> gtsam.CustomFactor:
+    I3 = np.eye(3)
+    cov = q * np.block([[dt**3 / 3 * I3, dt**2 / 2 * I3], [dt**2 / 2 * I3, dt * I3]])
+    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+    Z = np.zeros((3, 3))
+    J = [np.vstack([-I3, Z]), np.vstack([-dt * I3, -I3]), np.vstack([I3, Z]), np.vstack([Z, I3])]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        k = this.keys()
+        x0, v0 = values.atPoint3(k[0]), values.atPoint3(k[1])
+        x1, v1 = values.atPoint3(k[2]), values.atPoint3(k[3])
+        if H is not None:
+            for i in range(4):
+                H[i] = J[i]
+        return np.concatenate([x1 - x0 - v0 * dt, v1 - v0])
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
+def smooth_track(
+    points: np.ndarray,
+    fps: float,
+    measurement_sigma_mm: float = 1.0,
+    accel_sigma_mm_s2: float = 3000.0,
+    robust: str = "huber",
+    robust_k: float = 1.345,
+    covariance: bool = True,
+) -> SmoothResult:
+    """Smooth one fish's triangulated points.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n_frames, 3)
+        Triangulated positions for consecutive frames, mm; NaN rows are gaps that the
+        motion prior bridges. At least one row must be finite.
+    fps : float
+        Frame rate, 1/s.
+    measurement_sigma_mm : float
+        Standard deviation of a triangulated point, mm.
+    accel_sigma_mm_s2 : float
+        Standard deviation of the white-noise acceleration, mm/s^2 (spectral density
+        ``q = sigma^2 dt``).
+    robust : {"huber", "cauchy", "none"}
+        Robust kernel of the measurement factors; ``robust_k`` its width in sigmas.
+    covariance : bool
+        Compute marginal covariances (costs about as much as the optimisation).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    ok = np.isfinite(pts).all(axis=1)
+    if not ok.any():
+        raise ValueError("smooth_track needs at least one finite point")
+    dt = 1.0 / fps
+    q = accel_sigma_mm_s2**2 * dt
+
+    # Noise models.
+    base = gtsam.noiseModel.Isotropic.Sigma(3, measurement_sigma_mm)
+    if robust == "huber":
+        meas_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base
+        )
+    elif robust == "cauchy":
+        meas_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k), base
+        )
+    else:
+        meas_noise = base
+
+    # Graph.
+    graph = gtsam.NonlinearFactorGraph()
+    for k in np.flatnonzero(ok):
+        graph.add(gtsam.PriorFactorPoint3(X(int(k)), pts[k], meas_noise))
+    for k in range(n - 1):
+        graph.add(_motion_factor(dt, q, [X(k), V(k), X(k + 1), V(k + 1)]))
+    if ok.sum() == 1:
+        # A lone measurement leaves the velocity free: pin it weakly at rest.
+        graph.add(gtsam.PriorFactorPoint3(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1e3)))
+
+    # Initial values: linear interpolation over gaps.
+    idx = np.arange(n)
+    init_x = np.column_stack([np.interp(idx, idx[ok], pts[ok, d]) for d in range(3)])
+    init_v = np.gradient(init_x, dt, axis=0) if n > 1 else np.zeros((1, 3))
+    initial = gtsam.Values()
+    for k in range(n):
+        initial.insert(X(k), init_x[k])
+        initial.insert(V(k), init_v[k])
+
+    # Optimizer.
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(50)
+    params.setRelativeErrorTol(1e-6)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    positions = np.array([result.atPoint3(X(k)) for k in range(n)])
+    velocities = np.array([result.atPoint3(V(k)) for k in range(n)])
+    sigma = np.full(n, np.nan)
+    if covariance:
+        try:
+            marg = gtsam.Marginals(graph, result)
+            sigma = np.array(
+                [np.sqrt(np.trace(marg.marginalCovariance(X(k))) / 3) for k in range(n)]
+            )
+        except RuntimeError as exc:  # indeterminate system: keep NaN, say so
+            log.warning("marginal covariances unavailable: %s", exc)
+    return SmoothResult(positions, velocities, sigma)

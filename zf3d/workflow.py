@@ -1,0 +1,94 @@
+"""What the Snakefile needs to know about the experiments, computed here so the Snakefile
+stays free of logic."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from zf3d.io.experiment import Experiment, find_experiments, load_experiment
+
+
+@dataclass(frozen=True)
+class Target:
+    """One experiment and the folder its results go to."""
+
+    exp: Experiment
+    out: str
+
+    @property
+    def has_gt3d(self) -> bool:
+        return (self.exp.gt_dir / "tracks3d.csv").is_file()
+
+    @property
+    def has_gt2d(self) -> bool:
+        return all((self.exp.gt_dir / "tracks2d" / f"{v}.csv").is_file() for v in self.exp.views)
+
+    @property
+    def calibrate(self) -> bool:
+        """Calibrate when there are board images for every view, or a calibration given."""
+        return self.exp.has_calibration_images or (self.exp.root / "calibration.yaml").is_file()
+
+    def final_tracks(self) -> list[str]:
+        """The tracks the export and evaluation read: 3D for stereo, else 2D per view."""
+        if self.exp.stereo:
+            return [f"{self.out}/tracks3d.csv"]
+        return [f"{self.out}/tracks2d/{v}.csv" for v in self.exp.views]
+
+    def files(self) -> list[str]:
+        """Every file of the output contract for this experiment."""
+        o, e = self.out, self.exp
+        files = [f"{o}/tracks2d/{v}.csv" for v in e.views] + [f"{o}/summary.csv"]
+        if self.calibrate:
+            files.append(f"{o}/calibration.yaml")
+        if e.stereo:
+            files += [f"{o}/tracks3d.csv"]
+            if self.has_gt3d:
+                files.append(f"{o}/evaluation.json")
+        elif self.has_gt2d:
+            files.append(f"{o}/evaluation.json")
+        return files
+
+
+def targets(config: dict) -> dict[str, Target]:
+    """Output folder -> :class:`Target` for every experiment of the workflow config.
+
+    ``config["outdir"]`` (used by ``zf3d run``) sends a single experiment straight to that
+    folder; otherwise each experiment goes to ``<results>/<name>``.
+    """
+    exps = [load_experiment(p) for p in find_experiments(config["experiments"])]
+    if config.get("outdir"):
+        if len(exps) != 1:
+            raise ValueError("outdir is only for a single experiment")
+        return {str(config["outdir"]): Target(exps[0], str(config["outdir"]))}
+    res = str(config["results"]).rstrip("/")
+    return {f"{res}/{e.name}": Target(e, f"{res}/{e.name}") for e in exps}
+
+
+def out_regex(tgts: dict[str, Target]) -> str:
+    """Wildcard constraint matching exactly the known output folders."""
+    return "|".join(re.escape(o) for o in tgts) or "(?!)"
+
+
+def json_arg(section) -> str:
+    """A config section as compact JSON for ``--params``."""
+    return json.dumps(section, sort_keys=True, separators=(",", ":"))
+
+
+def video_input(tgt: Target, view: str) -> list[str]:
+    src = tgt.exp.video(view)
+    det = tgt.exp.detections(view)
+    return [str(p) for p in (src, det) if p is not None]
+
+
+def calib_inputs(tgt: Target) -> list[str]:
+    given = tgt.exp.root / "calibration.yaml"
+    if given.is_file():
+        return [str(given)]
+    return [str(tgt.exp.calib_source(v)) for v in tgt.exp.views]
+
+
+def exp_dir(tgt: Target) -> str:
+    return str(Path(tgt.exp.root))
