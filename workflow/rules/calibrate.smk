@@ -10,5 +10,7 @@ rule calibrate:
         cfg=wf.json_arg(config["calibrate"]),
     log:
         "{out}/logs/calibrate.log",
+    conda:
+        "../envs/zf3d.yaml"
     shell:
         "zf3d calibrate {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"

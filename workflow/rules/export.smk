@@ -9,6 +9,8 @@ rule export:
         cfg=wf.json_arg(config["export"]),
     log:
         "{out}/logs/export.log",
+    conda:
+        "../envs/zf3d.yaml"
     shell:
         "zf3d export {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"
 
@@ -23,6 +25,8 @@ rule evaluate:
         cfg=wf.json_arg(config["evaluate"]),
     log:
         "{out}/logs/evaluate.log",
+    conda:
+        "../envs/zf3d.yaml"
     shell:
         "zf3d evaluate-experiment {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} "
         "--log {log:q}"

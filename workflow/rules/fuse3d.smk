@@ -10,5 +10,7 @@ rule fuse3d:
         cfg=wf.json_arg(config["fuse3d"]),
     log:
         "{out}/logs/fuse3d.log",
+    conda:
+        "../envs/zf3d.yaml"
     shell:
         "zf3d fuse3d {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"

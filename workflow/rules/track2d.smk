@@ -9,6 +9,8 @@ rule track2d:
         cfg=wf.json_arg(config["track2d"]),
     log:
         "{out}/logs/track2d_{view}.log",
+    conda:
+        "../envs/zf3d.yaml"
     shell:
         "zf3d track2d {params.exp:q} --view {wildcards.view} --out {wildcards.out:q} "
         "--params {params.cfg:q} --log {log:q}"

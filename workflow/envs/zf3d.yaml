@@ -1,0 +1,20 @@
+# Software environment of every rule, for `snakemake --sdm conda` (optional: the README's
+# make targets use the project's .venv instead). Mirrors pyproject.toml.
+channels:
+  - conda-forge
+dependencies:
+  - python=3.11
+  - pip
+  - pip:
+      - opencv-python-headless
+      - numpy
+      - open3d
+      - gtsam
+      - scipy
+      - pandas
+      - pyyaml
+      - jsonschema
+      - motmetrics
+      - matplotlib
+      - tqdm
+      - -e ../..
