@@ -1,0 +1,95 @@
+"""End to end: `zf3d synth` experiments through the Snakemake workflow."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from zf3d.synth import make_experiment
+
+pytestmark = pytest.mark.integration
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _env():
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    return env
+
+
+def _snakemake(tmp_path, exp, results, *extra):
+    cmd = [
+        sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
+        "--cores", "2", "--directory", str(tmp_path),
+        "--config", f"experiments={exp}", f"results={results}", *extra,
+    ]
+    proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def stereo_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("stereo")
+    exp = make_experiment(tmp / "exp3", fish=3, frames=120, seed=3, image_size=(480, 384), n_boards=10)
+    _snakemake(tmp, exp, tmp / "results")
+    return exp, tmp / "results" / "exp3"
+
+
+def test_stereo_output_contract(stereo_run):
+    exp, out = stereo_run
+    for f in ["calibration.yaml", "calibration_qc.png", "tracks2d/top.csv", "tracks2d/front.csv",
+              "tracks3d.csv", "tracks3d.meta.yaml", "summary.csv", "trajectories.png",
+              "evaluation.json", "logs/calibrate.log", "logs/track2d_top.log",
+              "logs/fuse3d.log", "logs/export.log"]:
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    t3 = pd.read_csv(out / "tracks3d.csv")
+    assert list(t3.columns[:5]) == ["frame", "id", "x", "y", "z"]
+    assert sorted(t3["id"].unique()) == [0, 1, 2]
+    t2 = pd.read_csv(out / "tracks2d" / "top.csv")
+    assert list(t2.columns[:7]) == ["frame", "id", "x", "y", "major", "minor", "angle"]
+    assert t2.groupby("frame")["id"].nunique().max() == 3
+
+
+def test_stereo_accuracy(stereo_run):
+    _, out = stereo_run
+    m = json.loads((out / "evaluation.json").read_text())["3d"]
+    assert m["mota"] >= 0.85, m
+    assert m["motp"] < 3.0, m  # mm
+
+
+def test_rerun_is_a_no_op_and_param_change_reruns_only_dependents(stereo_run, tmp_path):
+    exp, out = stereo_run
+    results = out.parent
+    cwd = results.parent
+    dry = _snakemake(cwd, exp, results, "-n")
+    assert "Nothing to be done" in dry.stdout + dry.stderr
+    dry = _snakemake(cwd, exp, results, "-n", "--config", "fuse3d={'gate_mm': 9.0}")
+    text = dry.stdout + dry.stderr
+    assert "fuse3d" in text and "track2d" not in text.split("Job stats")[-1].split("Reasons")[0]
+
+
+def test_mono_workflow(tmp_path):
+    exp = make_experiment(tmp_path / "mono", fish=3, frames=80, mono=True, seed=4, image_size=(480, 384), n_boards=6)
+    _snakemake(tmp_path, exp, tmp_path / "results")
+    out = tmp_path / "results" / "mono"
+    assert (out / "tracks2d" / "top.csv").is_file()
+    assert (out / "summary.csv").is_file() and (out / "calibration.yaml").is_file()
+    assert not (out / "tracks3d.csv").exists()
+    m = json.loads((out / "evaluation.json").read_text())["top"]
+    assert m["mota"] >= 0.85, m
+
+
+def test_zf3d_run_writes_the_contract_into_out(tmp_path):
+    exp = make_experiment(tmp_path / "m2", fish=2, frames=40, mono=True, seed=5, image_size=(480, 384), n_boards=5)
+    out = tmp_path / "custom_out"
+    proc = subprocess.run([sys.executable, "-m", "zf3d", "run", str(exp), "--out", str(out)],
+                          env=_env(), capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (out / "tracks2d" / "top.csv").is_file() and (out / "summary.csv").is_file()
