@@ -1,0 +1,4 @@
+type: checkerboard
+cols: 9
+rows: 6
+square_mm: 20

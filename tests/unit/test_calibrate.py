@@ -1,0 +1,262 @@
+"""Tests of zf3d.calibrate: real board images, synthetic ground truth, bad input."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from zf3d.calibrate import (
+    CalibrationResult,
+    board_object_points,
+    calibrate,
+    detect_board,
+    qc_figure,
+)
+from zf3d.errors import Zf3dError
+from zf3d.io.calibration import read_calibration, write_calibration
+from zf3d.io.experiment import load_experiment
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+STEREO = DATA / "opencv_stereo"
+ANIPOSE = DATA / "anipose_4cam"
+CHECKER_9x6_1MM = {"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 1}
+ANIPOSE_BOARD = {
+    "type": "charuco",
+    "cols": 8,
+    "rows": 11,
+    "square_mm": 24,
+    "marker_mm": 18.75,
+    "dictionary": "DICT_4X4_1000",
+}
+
+
+def _make_exp(root: Path, views: list[str], board: dict) -> Path:
+    """An experiment directory with empty detections (load_experiment needs an input)."""
+    (root / "detections").mkdir(parents=True, exist_ok=True)
+    for v in views:
+        (root / "detections" / f"{v}.csv").write_text("frame,x,y\n")
+        (root / "calib" / v).mkdir(parents=True, exist_ok=True)
+    cfg = {"fish": 1, "views": views, "board": board}
+    (root / "experiment.yaml").write_text(yaml.safe_dump(cfg))
+    return root
+
+
+def _rot_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def stereo_result(tmp_path_factory) -> CalibrationResult:
+    if not STEREO.is_dir():
+        pytest.skip(f"real data not available: {STEREO} (see ../shared/data/README.md)")
+    root = _make_exp(tmp_path_factory.mktemp("stereo") / "exp", ["left", "right"], CHECKER_9x6_1MM)
+    for side in ("left", "right"):
+        for f in sorted(STEREO.glob(f"{side}*.jpg")):
+            (root / "calib" / side / f"{f.stem[len(side) :]}.jpg").symlink_to(f)
+    return calibrate(load_experiment(root), {})
+
+
+# -- boards ---------------------------------------------------------------------------------
+def test_board_object_points_checkerboard():
+    pts = board_object_points({"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20})
+    assert pts.shape == (54, 3)
+    np.testing.assert_allclose(pts[1], [20, 0, 0])
+    np.testing.assert_allclose(pts[9], [0, 20, 0])
+    np.testing.assert_allclose(pts[-1], [160, 100, 0])
+    assert (pts[:, 2] == 0).all()
+
+
+def test_board_object_points_charuco():
+    pts = board_object_points(ANIPOSE_BOARD)
+    assert pts.shape == (7 * 10, 3)
+    assert np.isclose(np.diff(np.sort(np.unique(pts[:, 0]))).min(), 24)
+
+
+def test_bad_board_type():
+    with pytest.raises(Zf3dError, match="board type"):
+        board_object_points({"type": "circles", "cols": 4, "rows": 4, "square_mm": 1})
+
+
+def test_detect_board_real_image():
+    if not STEREO.is_dir():
+        pytest.skip(f"real data not available: {STEREO}")
+    gray = cv2.imread(str(STEREO / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
+    pts = detect_board(gray, CHECKER_9x6_1MM)
+    assert pts.shape == (54, 2)
+    pts2, ids = detect_board(gray, CHECKER_9x6_1MM, return_ids=True)
+    np.testing.assert_array_equal(ids, np.arange(54))
+    assert detect_board(np.full((200, 200), 128, np.uint8), CHECKER_9x6_1MM) is None
+    # wrong size: no board
+    assert detect_board(gray, {**CHECKER_9x6_1MM, "cols": 10}) is None
+
+
+# -- real stereo ----------------------------------------------------------------------------
+def test_opencv_stereo_figures(stereo_result):
+    res = stereo_result
+    left, right = res.group["left"], res.group["right"]
+    assert res.group.names == ["left", "right"]
+    np.testing.assert_allclose(left.R, np.eye(3))
+    np.testing.assert_allclose(left.t, 0)
+    assert res.extra["stereo"]["rms_px"] <= 0.5
+    pair = res.extra["stereo"]["pairs"]["left-right"]
+    assert pair["n_pairs"] == 13 and pair["rms_px"] <= 0.5
+    for cam in (left, right):
+        assert abs(cam.K[0, 0] - 536) / 536 < 0.02
+        assert cam.image_size == (640, 480)
+    # baseline about 3.3 square widths (square_mm = 1), mostly along x
+    base = right.center - left.center
+    assert 3.1 < np.linalg.norm(base) < 3.5
+    assert abs(base[0]) > 0.95 * np.linalg.norm(base)
+    info = res.extra["cameras"]["left"]
+    assert info["n_images"] == 13 and info["rms_px"] < 0.5
+    assert list(res.per_image.columns) == ["view", "image", "rms_px", "used", "reason"]
+    assert len(res.per_image) == 26 and res.per_image["used"].all()
+
+
+def test_write_read_roundtrip(stereo_result, tmp_path):
+    path = tmp_path / "calibration.yaml"
+    write_calibration(stereo_result.group, path, extra=stereo_result.extra)
+    back = read_calibration(path)
+    np.testing.assert_allclose(back["right"].K, stereo_result.group["right"].K, rtol=1e-9)
+    np.testing.assert_allclose(back["right"].t, stereo_result.group["right"].t, atol=1e-8)
+
+
+def test_qc_figure(stereo_result, tmp_path):
+    out = tmp_path / "qc" / "calibration.png"
+    qc_figure(stereo_result, out)
+    assert out.is_file() and out.stat().st_size > 1000
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_mono_and_outlier_drop(tmp_path):
+    if not STEREO.is_dir():
+        pytest.skip(f"real data not available: {STEREO}")
+    root = _make_exp(tmp_path / "exp", ["left"], CHECKER_9x6_1MM)
+    files = sorted(STEREO.glob("left*.jpg"))[:9]
+    for f in files:
+        (root / "calib" / "left" / f.name).symlink_to(f)
+    # One image warped by a wavy displacement (amplitude 4 px): the board is still found
+    # but fits no pinhole camera, so it must be dropped.
+    img = cv2.imread(str(files[0]), cv2.IMREAD_GRAYSCALE)
+    yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]].astype(np.float32)
+    warped = cv2.remap(img, xx + 4 * np.sin(yy / 15), yy + 4 * np.cos(xx / 17), cv2.INTER_LINEAR)
+    cv2.imwrite(str(root / "calib" / "left" / "left99.png"), warped)
+    res = calibrate(load_experiment(root), {"max_images": 10})
+    cam = res.group["left"]
+    np.testing.assert_allclose(cam.R, np.eye(3))
+    np.testing.assert_allclose(cam.t, 0)
+    assert "stereo" not in res.extra
+    df = res.per_image
+    assert len(df) == 10
+    info = res.extra["cameras"]["left"]
+    assert info["dropped"] == ["left99"]
+    assert info["n_images"] == int(df["used"].sum()) == 9
+    row = df[df["image"] == "left99"].iloc[0]
+    assert not row["used"] and row["reason"].startswith("rms") and row["rms_px"] > 1.0
+    assert abs(cam.K[0, 0] - 536) / 536 < 0.02
+    # max_images caps the images read per view (evenly spaced)
+    res = calibrate(load_experiment(root), {"max_images": 4})
+    assert len(res.per_image) == 4
+
+
+# -- ChArUco ----------------------------------------------------------------------------------
+def test_charuco_two_views(tmp_path):
+    if not ANIPOSE.is_dir():
+        pytest.skip(f"real data not available: {ANIPOSE}")
+    root = _make_exp(tmp_path / "exp", ["top", "mid"], ANIPOSE_BOARD)
+    for v in ("top", "mid"):
+        shutil.rmtree(root / "calib" / v)
+        (root / "calib" / v).symlink_to(ANIPOSE / v)
+    gray = cv2.imread(str(sorted((ANIPOSE / "top").glob("*.jpg"))[0]), cv2.IMREAD_GRAYSCALE)
+    pts, ids = detect_board(gray, ANIPOSE_BOARD, return_ids=True)
+    assert len(pts) == len(ids) >= 6 and ids.max() < 70
+    res = calibrate(load_experiment(root), {"max_images": 10})
+    assert res.extra["stereo"]["pairs"]["top-mid"]["n_pairs"] == 10
+    assert res.extra["stereo"]["rms_px"] < 0.6
+    for v in ("top", "mid"):
+        assert res.extra["cameras"][v]["rms_px"] < 0.6
+    # top and mid are about 20 cm apart (24 mm squares)
+    assert 150 < np.linalg.norm(res.group["mid"].center) < 260
+
+
+# -- synthetic ground truth -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def synth_result(tmp_path_factory):
+    synth = pytest.importorskip("zf3d.synth")
+    out = tmp_path_factory.mktemp("synth") / "exp"
+    synth.make_experiment(out, fish=1, frames=2, n_boards=12)
+    res = calibrate(load_experiment(out), {})
+    return res, read_calibration(out / "gt" / "cameras.yaml")
+
+
+def _synth_errors(res, gt):
+    k_err = max(
+        float(np.abs(res.group[v].K - gt[v].K).max() / gt[v].K[0, 0]) for v in ("top", "front")
+    )
+    est, true = res.group["front"], gt["front"]
+    t_err = float(np.linalg.norm(est.t - true.t))
+    r_err = _rot_deg(est.R @ true.R.T)
+    return k_err, t_err, r_err
+
+
+def test_synthetic_recovers_cameras_loosely(synth_result):
+    res, gt = synth_result
+    assert res.group.names == ["top", "front"]
+    assert res.extra["stereo"]["rms_px"] < 0.3
+    k_err, t_err, r_err = _synth_errors(res, gt)
+    base = np.linalg.norm(gt["front"].center)
+    assert k_err < 0.04 and t_err < 0.03 * base and r_err < 2.5
+
+
+@pytest.mark.xfail(
+    strict=False,
+    reason="synth boards are near-frontal, in the image centre only: intrinsics are "
+    "ill-conditioned (fx/fy/cy off by 1-3 %) whatever the distortion model",
+)
+def test_synthetic_recovers_cameras_tightly(synth_result):
+    res, gt = synth_result
+    k_err, t_err, r_err = _synth_errors(res, gt)
+    assert k_err < 0.01 and t_err < 1.0 and r_err < 0.2
+
+
+# -- bad input --------------------------------------------------------------------------------
+def test_no_board_found(tmp_path):
+    root = _make_exp(tmp_path / "exp", ["top"], CHECKER_9x6_1MM)
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        img = rng.integers(0, 255, (120, 160), dtype=np.uint8)
+        cv2.imwrite(str(root / "calib" / "top" / f"{i:02d}.png"), img)
+    with pytest.raises(Zf3dError, match=r"no 9x6 checkerboard board found in any of the 4 images"):
+        calibrate(load_experiment(root), {})
+
+
+def test_mixed_image_sizes(tmp_path):
+    root = _make_exp(tmp_path / "exp", ["top"], CHECKER_9x6_1MM)
+    cv2.imwrite(str(root / "calib" / "top" / "01.png"), np.zeros((120, 160), np.uint8))
+    cv2.imwrite(str(root / "calib" / "top" / "02.png"), np.zeros((100, 160), np.uint8))
+    with pytest.raises(Zf3dError, match=r"02\.png: image size 160x100"):
+        calibrate(load_experiment(root), {})
+
+
+def test_missing_calib_folder(tmp_path):
+    root = _make_exp(tmp_path / "exp", ["top"], CHECKER_9x6_1MM)
+    shutil.rmtree(root / "calib" / "top")
+    with pytest.raises(Zf3dError, match="no board images for view 'top'"):
+        calibrate(load_experiment(root), {})
+
+
+def test_views_without_shared_images(tmp_path):
+    if not STEREO.is_dir():
+        pytest.skip(f"real data not available: {STEREO}")
+    root = _make_exp(tmp_path / "exp", ["left", "right"], CHECKER_9x6_1MM)
+    for f in sorted(STEREO.glob("left*.jpg"))[:5]:
+        (root / "calib" / "left" / f"a{f.stem[4:]}.jpg").symlink_to(f)
+    for f in sorted(STEREO.glob("right*.jpg"))[:5]:
+        (root / "calib" / "right" / f"b{f.stem[5:]}.jpg").symlink_to(f)
+    with pytest.raises(Zf3dError, match="view 'right' shares no usable board image"):
+        calibrate(load_experiment(root), {})
