@@ -492,6 +492,34 @@ def _board_pose(rng: np.random.Generator, stereo: bool) -> tuple[np.ndarray, np.
     return R, origin
 
 
+def _camera_board_pose(rng: np.random.Generator, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """A board pose in front of one camera, in world coordinates (rotation, origin).
+
+    The board centre is 300-600 mm along a random direction of the field of view and its
+    normal is tilted 15-45 deg from the viewing direction, about a random axis.
+    """
+    w, h = cam.image_size
+    px = rng.uniform([0.15 * w, 0.15 * h], [0.85 * w, 0.85 * h])
+    _, d = cam.rays(px[None])
+    centre = cam.center + rng.uniform(300, 600) * d[0]
+    n = -d[0]  # towards the camera
+    axis = np.cross(n, rng.normal(size=3))
+    axis /= np.linalg.norm(axis)
+    ang = np.radians(rng.uniform(15, 45))
+    # Rodrigues rotation of n about axis by ang.
+    n = n * np.cos(ang) + np.cross(axis, n) * np.sin(ang) + axis * (axis @ n) * (1 - np.cos(ang))
+    u0 = cam.R[0] - (cam.R[0] @ n) * n  # board x roughly along the image x axis
+    u0 /= np.linalg.norm(u0)
+    roll = np.radians(rng.uniform(-30, 30))
+    v0 = np.cross(n, u0)
+    u = np.cos(roll) * u0 + np.sin(roll) * v0
+    v = np.cross(u, n)
+    R = np.column_stack([u, v, -n])
+    sq = float(BOARD["square_mm"])
+    mid = np.array([(BOARD["cols"] - 1) * sq / 2, (BOARD["rows"] - 1) * sq / 2])
+    return R, centre - mid[0] * u - mid[1] * v
+
+
 def _pose_ok(cams: list[Camera], R_w: np.ndarray, o_w: np.ndarray, max_oblique: float) -> bool:
     outline = _board_outline() @ R_w.T + o_w
     centre = (board_object_points() @ R_w.T + o_w).mean(axis=0)
@@ -758,6 +786,22 @@ def _write_all(
             for cam in group.cameras:
                 img = render_board(cam, R_w, o_w, grids[cam.name], rng)
                 path = root / "calib" / cam.name / f"board_{b:02d}.png"
+                if not cv2.imwrite(str(path), img):
+                    raise Zf3dError(f"{path}: could not write the image")
+        # Per-camera boards, as a user waves the board in front of each camera: strong
+        # tilts about both axes and the image corners covered, which the shared poses
+        # (seen by both cameras, so all tilted the same way) cannot give the intrinsics.
+        for ci, cam in enumerate(group.cameras):
+            for b in range(n_boards if stereo else 0):
+                for _ in range(20000):
+                    R_w, o_w = _camera_board_pose(rng, cam)
+                    if _pose_ok([cam], R_w, o_w, 60.0):
+                        break
+                else:
+                    raise Zf3dError("synth: could not place a single-view board; use a larger image")
+                img = render_board(cam, R_w, o_w, grids[cam.name], rng)
+                # Stems unique to the camera, so no other view pairs with them.
+                path = root / "calib" / cam.name / f"solo_{100 * (ci + 1) + b:03d}.png"
                 if not cv2.imwrite(str(path), img):
                     raise Zf3dError(f"{path}: could not write the image")
 

@@ -45,8 +45,13 @@ def test_files_and_experiment_yaml(stereo):
     ]:
         assert (stereo / rel).is_file(), rel
     for view in ("top", "front"):
-        names = sorted(p.name for p in (stereo / "calib" / view).glob("*.png"))
+        names = sorted(p.name for p in (stereo / "calib" / view).glob("board_*.png"))
         assert names == [f"board_{i:02d}.png" for i in range(4)]
+        # Plus single-view boards whose stems no other view shares.
+        solo = {p.stem for p in (stereo / "calib" / view).glob("solo_*.png")}
+        assert len(solo) == 4
+        other = "front" if view == "top" else "top"
+        assert not solo & {p.stem for p in (stereo / "calib" / other).glob("*.png")}
     exp = load_experiment(stereo)
     assert exp.fish == 3 and exp.views == ["top", "front"] and exp.fps == 30.0
     assert exp.board() == {"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20}

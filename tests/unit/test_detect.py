@@ -1,0 +1,123 @@
+"""Tests of zf3d.detect: background, polarity, mask, PCA ellipses, blobs."""
+
+import cv2
+import numpy as np
+import pytest
+
+from zf3d.detect import (
+    ellipse_pca,
+    estimate_background,
+    find_blobs,
+    foreground_mask,
+    polarity,
+)
+from zf3d.errors import Zf3dError
+
+
+def _ellipse_mask(shape, centre, axes_full, angle):
+    img = np.zeros(shape, np.uint8)
+    # cv2.ellipse takes semi-axes; draw at 16x sub-pixel precision
+    c = tuple(int(round(v * 16)) for v in centre)
+    ax = tuple(int(round(v * 8)) for v in axes_full)
+    cv2.ellipse(img, c, ax, angle, 0, 360, 255, -1, cv2.LINE_8, 4)
+    return img > 0
+
+
+def _ellipse_pixels(shape, centre, axes_full, angle):
+    """Pixels whose centres lie inside the ellipse (exact rasterisation)."""
+    yy, xx = np.mgrid[: shape[0], : shape[1]].astype(float)
+    th = np.radians(angle)
+    dx, dy = xx - centre[0], yy - centre[1]
+    u = np.cos(th) * dx + np.sin(th) * dy
+    v = -np.sin(th) * dx + np.cos(th) * dy
+    return (u / (axes_full[0] / 2)) ** 2 + (v / (axes_full[1] / 2)) ** 2 <= 1.0
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 75.0, -45.0, 90.0])
+def test_ellipse_pca_recovers_rasterised_ellipse(angle):
+    mask = _ellipse_pixels((200, 200), (101.3, 97.6), (60.0, 20.0), angle)
+    ys, xs = np.nonzero(mask)
+    cx, cy, major, minor, ang = ellipse_pca(xs, ys)
+    assert cx == pytest.approx(101.3, abs=0.2)
+    assert cy == pytest.approx(97.6, abs=0.2)
+    assert major == pytest.approx(60.0, rel=0.03)
+    assert minor == pytest.approx(20.0, rel=0.03)
+    d = (ang - angle + 90.0) % 180.0 - 90.0
+    assert abs(d) < 1.0
+    assert -90.0 < ang <= 90.0
+
+
+def test_ellipse_pca_rejects_empty():
+    with pytest.raises(Zf3dError):
+        ellipse_pca(np.zeros(0), np.zeros(0))
+
+
+def test_find_blobs_on_drawn_image():
+    mask = np.zeros((120, 160), bool)
+    mask |= _ellipse_mask(mask.shape, (40.0, 40.0), (30.0, 10.0), 20.0)
+    mask |= _ellipse_mask(mask.shape, (110.0, 80.0), (40.0, 12.0), -60.0)
+    mask[5, 150] = True  # speck below min_area
+    labels, blobs = find_blobs(mask, min_area=15)
+    assert labels.dtype == np.int32
+    assert len(blobs) == 2
+    assert set(np.unique(labels)) == {0, 1, 2}
+    b = blobs.sort_values("x").reset_index(drop=True)
+    assert b.loc[0, "x"] == pytest.approx(40.0, abs=0.3)
+    assert b.loc[1, "y"] == pytest.approx(80.0, abs=0.3)
+    assert b.loc[0, "major"] == pytest.approx(30.0, rel=0.05)
+    assert b.loc[1, "minor"] == pytest.approx(12.0, rel=0.08)
+    assert b.loc[0, "angle"] == pytest.approx(20.0, abs=2.0)
+    assert b.loc[1, "angle"] == pytest.approx(-60.0, abs=2.0)
+    # per-blob moments agree with ellipse_pca on the blob's own pixels
+    for _, row in blobs.iterrows():
+        ys, xs = np.nonzero(labels == row["label"])
+        ref = ellipse_pca(xs, ys)
+        np.testing.assert_allclose(
+            [row.x, row.y, row.major, row.minor, row.angle], ref, rtol=1e-6, atol=1e-6
+        )
+        assert row["area"] == xs.size
+
+
+def test_find_blobs_empty_mask():
+    labels, blobs = find_blobs(np.zeros((10, 10), bool), 5)
+    assert len(blobs) == 0 and labels.max() == 0
+
+
+def _moving_blob_frames(n=15, dark=True):
+    rng = np.random.default_rng(1)
+    frames = []
+    for i in range(n):
+        f = np.full((60, 100), 180.0) + rng.normal(0, 3, (60, 100))
+        x = 5 + 6 * i
+        f[25:35, x : x + 10] += -100 if dark else 60
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    return np.stack(frames)
+
+
+def test_background_median_ignores_moving_blob():
+    frames = _moving_blob_frames()
+    bg = estimate_background(frames)
+    assert bg.dtype == np.float32 and bg.shape == (60, 100)
+    assert np.abs(bg - 180).max() < 15
+
+
+def test_polarity_and_mask():
+    for dark in (True, False):
+        frames = _moving_blob_frames(dark=dark)
+        bg = estimate_background(frames)
+        pol = polarity(frames, bg)
+        assert pol == ("dark" if dark else "bright")
+        mask = foreground_mask(frames[3], bg, 25, pol)
+        assert mask.dtype == bool
+        assert mask[25:35, 23:33].all()
+        assert mask.sum() == 100
+        # the wrong polarity sees nothing
+        other = "bright" if dark else "dark"
+        assert foreground_mask(frames[3], bg, 25, other).sum() == 0
+
+
+def test_mask_rejects_bad_input():
+    with pytest.raises(Zf3dError):
+        foreground_mask(np.zeros((5, 5), np.uint8), np.zeros((6, 5)), 25, "dark")
+    with pytest.raises(Zf3dError):
+        foreground_mask(np.zeros((5, 5), np.uint8), np.zeros((5, 5)), 25, "grey")

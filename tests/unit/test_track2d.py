@@ -1,0 +1,312 @@
+"""Tests of zf3d.track2d: motion model, weights, joint assignment, resampling, tracking."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from zf3d.errors import Zf3dError
+from zf3d.track2d import (
+    DEFAULTS,
+    OUTPUT_COLUMNS,
+    assign_blobs,
+    blob_scores,
+    ellipse_points,
+    head_direction,
+    hypotheses_bruteforce,
+    lookup_labels,
+    params_with_defaults,
+    predict,
+    predict_step_length,
+    split_blob,
+    systematic_resample,
+    track,
+    track_source,
+    unit_disc_points,
+    weigh,
+    wrap180,
+)
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+# ----------------------------------------------------------------------------- motion model
+
+
+def test_step_length_third_order_model():
+    # constant speed, constant acceleration, constant jerk are extrapolated exactly
+    assert predict_step_length(np.array([3.0, 3.0, 3.0])) == pytest.approx(3.0)
+    assert predict_step_length(np.array([4.0, 3.0, 2.0])) == pytest.approx(5.0)
+    s1, s2, s3 = 4.0, 3.0, 3.0
+    assert predict_step_length(np.array([s1, s2, s3])) == pytest.approx(
+        s1 + (s1 - s2) + 0.5 * (s1 - 2 * s2 + s3)
+    )
+    # clipped to [0, 1.5 max]
+    assert predict_step_length(np.array([0.0, 5.0, 0.0])) == 0.0
+    assert predict_step_length(np.array([10.0, 0.0, 0.0])) == pytest.approx(15.0)
+
+
+def test_motion_model_moments():
+    p = params_with_defaults({})
+    rng = np.random.default_rng(0)
+    n_part = 200_000
+    heading = 30.0
+    pos0 = np.zeros((1, n_part, 2))
+    delta0 = np.full((1, n_part), heading)
+    L, turn = np.array([6.0]), np.array([4.0])
+    pos, delta = predict(pos0, delta0, L, turn, p, rng)
+    # step along the head direction: project on the predicted motion direction
+    d = np.radians(heading + turn[0])
+    along = pos[0] @ np.array([np.cos(d), np.sin(d)])
+    assert along.mean() == pytest.approx(6.0 * np.cos(np.radians(5.5)) ** 0, abs=0.1)
+    # std of the step (plus the small isotropic jitter)
+    assert along.std() == pytest.approx(np.hypot(p["sigma_v_px"], 0.5), rel=0.03)
+    # orientation spread = the double Gaussian's std around delta + theta_t
+    mix_std = np.sqrt(
+        p["theta_mix"] * p["sigma_theta1_deg"] ** 2
+        + (1 - p["theta_mix"]) * p["sigma_theta2_deg"] ** 2
+    )
+    dd = wrap180(delta[0] - heading - turn[0])
+    assert dd.mean() == pytest.approx(0.0, abs=0.05)
+    assert dd.std() == pytest.approx(mix_std, rel=0.02)
+    # the motion direction has the same spread (large steps: direction of the displacement)
+    pos, _ = predict(pos0, delta0, np.array([500.0]), turn, p, rng)
+    ang = np.degrees(np.arctan2(pos[0, :, 1], pos[0, :, 0]))
+    assert wrap180(ang - heading - turn[0]).std() == pytest.approx(mix_std, rel=0.03)
+
+
+def test_broad_prior_is_isotropic():
+    p = params_with_defaults({})
+    rng = np.random.default_rng(1)
+    pos0 = np.zeros((2, 50_000, 2))
+    pos, _ = predict(
+        pos0,
+        np.zeros((2, 50_000)),
+        np.array([5.0, 5.0]),
+        np.zeros(2),
+        p,
+        rng,
+        broad_sigma=np.array([8.0, 8.0]),
+        broad_all=np.array([True, False]),
+    )
+    assert pos[0].mean(axis=0) == pytest.approx([0.0, 0.0], abs=0.15)
+    assert pos[0].std(axis=0) == pytest.approx([8.0, 8.0], rel=0.03)
+    assert pos[1, :, 0].mean() > 3.0  # the other fish follows its motion model
+
+
+def test_head_direction_and_wrap():
+    assert wrap180(np.array([180.0, -180.0, 190.0, -190.0, 540.0])).tolist() == [
+        180.0,
+        180.0,
+        -170.0,
+        170.0,
+        180.0,
+    ]
+    assert head_direction(np.array([10.0]), np.array([-170.0]))[0] == pytest.approx(-170.0)
+    assert head_direction(np.array([10.0]), np.array([40.0]))[0] == pytest.approx(10.0)
+
+
+# ----------------------------------------------------------------------------- weights
+
+
+def test_weight_matches_bruteforce_pixel_count():
+    rng = np.random.default_rng(2)
+    h, w = 240, 320
+    labels = np.zeros((h, w), np.int32)
+    # foreground: two overlapping drawn ellipses and a rectangle
+    img = np.zeros((h, w), np.uint8)
+    cv2.ellipse(img, (150, 120), (60, 18), 25, 0, 360, 1, -1)
+    cv2.ellipse(img, (190, 140), (40, 12), -50, 0, 360, 1, -1)
+    img[60:100, 40:120] = 1
+    labels[img > 0] = 1
+    unit = unit_disc_points(100)
+    for _ in range(20):
+        cx, cy = rng.uniform([60, 60], [260, 180])
+        a, b = rng.uniform(30, 80), rng.uniform(10, 30)
+        ang = rng.uniform(-90, 90)
+        pts = ellipse_points(np.array([[[cx, cy]]]), a, b, np.array([[ang]]), unit)
+        frac = weigh(lookup_labels(labels, pts), np.array([1]))[0, 0]
+        ref = np.zeros((h, w), np.uint8)
+        cv2.ellipse(ref, ((cx, cy), (a, b), ang), 1, -1)
+        inside = ref > 0
+        brute = labels[inside].astype(bool).mean()
+        assert frac == pytest.approx(brute, abs=0.04)
+
+
+def test_lookup_outside_image_is_background():
+    labels = np.ones((10, 10), np.int32)
+    pts = np.array([[-3.0, 4.0], [4.0, 4.0], [4.0, 12.0], [9.4, 9.4]])
+    assert lookup_labels(labels, pts).tolist() == [0, 1, 0, 1]
+
+
+def test_blob_scores_bincount():
+    pl = np.array([[[1, 1, 0, 2], [2, 2, 2, 2]], [[0, 0, 0, 0], [1, 0, 0, 0]]])
+    S = blob_scores(pl, 2)
+    np.testing.assert_allclose(S, [[2 / 8, 5 / 8], [1 / 8, 0.0]])
+    np.testing.assert_allclose(weigh(pl, np.array([2, 0])), [[0.25, 1.0], [0.0, 0.0]])
+
+
+# ----------------------------------------------------------------------------- joint assignment
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6])
+def test_assignment_equals_bruteforce_hypotheses(m):
+    rng = np.random.default_rng(m)
+    for _ in range(20):
+        S = rng.random((m, m))
+        cols, best = hypotheses_bruteforce(S)
+        rows, lsa = linear_sum_assignment(S, maximize=True)
+        assert S[rows, lsa].sum() == pytest.approx(best)
+        np.testing.assert_array_equal(lsa, cols)
+        # with unit capacities and a prohibitive extra cost, assign_blobs is the same choice
+        got = assign_blobs(S, np.ones(m, int), extra_penalty=10.0, coast_score=-10.0)
+        np.testing.assert_array_equal(got, cols)
+
+
+def test_hypotheses_bruteforce_rejects_large():
+    with pytest.raises(Zf3dError):
+        hypotheses_bruteforce(np.zeros((7, 7)))
+
+
+def test_assign_blobs_capacity_and_coasting():
+    # two fish on one big blob (capacity 2), a third touches nothing
+    S = np.array([[0.9, 0.0], [0.8, 0.1], [0.0, 0.0]])
+    out = assign_blobs(S, np.array([2, 1]), coast_score=0.0)
+    assert out[0] == 0 and out[1] == 0
+    # with capacity 1 the second fish pays the extra-slot penalty: goes to blob 1
+    out = assign_blobs(S, np.array([1, 1]), extra_penalty=0.8)
+    assert out[0] == 0 and out[1] == 1
+    # no blobs at all: everybody coasts
+    assert assign_blobs(np.zeros((3, 0)), np.zeros(0, int)).tolist() == [-1, -1, -1]
+
+
+def test_split_blob_two_fish():
+    xs = np.r_[np.arange(0, 20), np.arange(30, 50)].astype(float)
+    ys = np.zeros_like(xs)
+    owner = split_blob(xs, ys, np.array([[8.0, 0.0], [42.0, 0.0]]), [20, 20], [4, 4], [0, 0])
+    assert owner.tolist() == [0] * 20 + [1] * 20
+
+
+# ----------------------------------------------------------------------------- resampling
+
+
+def test_systematic_resample_keeps_distribution():
+    rng = np.random.default_rng(3)
+    n_part = 1000
+    w = rng.random((4, n_part)) ** 4
+    vals = rng.normal(size=(4, n_part))
+    idx = systematic_resample(w, rng)
+    assert idx.shape == (4, n_part)
+    wn = w / w.sum(axis=1, keepdims=True)
+    for i in range(4):
+        counts = np.bincount(idx[i], minlength=n_part)
+        assert np.all(np.abs(counts - n_part * wn[i]) < 1.0 + 1e-9)
+        assert vals[i, idx[i]].mean() == pytest.approx((wn[i] * vals[i]).sum(), abs=0.02)
+    assert systematic_resample(np.array([0.0, 1.0, 0.0]), rng).tolist() == [1, 1, 1]
+    with pytest.raises(Zf3dError):
+        systematic_resample(np.zeros((2, 3)), rng)
+
+
+def test_params_defaults_and_errors():
+    p = params_with_defaults(None)
+    assert p == DEFAULTS
+    assert params_with_defaults({"particles": 50})["particles"] == 50
+    with pytest.raises(Zf3dError):
+        params_with_defaults({"particle": 50})
+    with pytest.raises(Zf3dError):
+        params_with_defaults({"theta_mix": 2})
+
+
+# ----------------------------------------------------------------------------- tracking
+
+
+def _fish_positions(n_frames):
+    t = np.arange(n_frames, dtype=float)
+    a = np.stack([30 + 4.0 * t, 90 + 0 * t], axis=1)  # left to right
+    b = np.stack([150 + 0 * t, 95 + 2.5 * (t - 30)], axis=1)  # top to bottom, crosses a
+    c = np.stack([80 + 30 * np.cos(t / 8), 170 + 20 * np.sin(t / 8)], axis=1)  # circles
+    return np.stack([a, b, c], axis=1)  # (frames, 3, 2)
+
+
+def _synthetic_video(n_frames=60, seed=0):
+    rng = np.random.default_rng(seed)
+    gt = _fish_positions(n_frames)
+    vel = np.gradient(gt, axis=0)
+    ang = np.degrees(np.arctan2(vel[..., 1], vel[..., 0]))
+    frames = []
+    for f in range(n_frames):
+        img = np.full((220, 320), 200, np.uint8)
+        for i in range(3):
+            (x, y), a = gt[f, i], ang[f, i]
+            cv2.ellipse(img, ((x, y), (26.0, 7.0), a), 60, -1, cv2.LINE_AA)
+        noise = rng.normal(0, 4, img.shape)
+        frames.append(np.clip(img + noise, 0, 255).astype(np.uint8))
+    return frames, gt, ang
+
+
+def test_track_synthetic_crossing():
+    frames, gt, gt_ang = _synthetic_video()
+    df = track(frames, 3, {"particles": 150}, np.random.default_rng(0))
+    assert list(df.columns) == OUTPUT_COLUMNS
+    sizes = df.groupby("frame").size()
+    assert sizes.index.tolist() == list(range(len(frames))) and (sizes == 3).all()
+    assert set(df["id"]) == {0, 1, 2}
+    # identity: each gt fish keeps the id it had at frame 0
+    pos = df.sort_values(["frame", "id"])[["x", "y"]].to_numpy().reshape(len(frames), 3, 2)
+    d0 = np.linalg.norm(pos[0][:, None] - gt[0][None], axis=-1)
+    _, ids = linear_sum_assignment(d0.T)  # ids[j] = tracker id of gt fish j
+    err = np.linalg.norm(pos[:, ids] - gt, axis=-1)
+    nearest = np.linalg.norm(pos[:, :, None] - gt[:, None], axis=-1).argmin(axis=1)
+    assert (nearest[-10:] == ids[None]).all()  # no swap after the crossing
+    assert err.mean() < 1.5
+    assert np.percentile(err, 95) < 5.0
+    # the crossing was seen as a merged blob, and head directions follow the motion
+    assert (df["n_in_blob"] == 2).any()
+    heads = df.sort_values(["frame", "id"])["angle"].to_numpy().reshape(len(frames), 3)[:, ids]
+    assert np.median(np.abs(wrap180(heads[5:] - gt_ang[5:]))) < 10.0
+
+
+def test_track_no_blobs_and_bad_input():
+    frames, _, _ = _synthetic_video(20)
+    bg = np.full((220, 320), 200.0, np.float32)
+    blank = [np.full((220, 320), 200, np.uint8)] * 3
+    df = track(frames[:10] + blank + frames[13:], 3, {}, np.random.default_rng(0), background=bg)
+    assert (df.groupby("frame").size() == 3).all()
+    assert df[df.frame.between(10, 12)]["coasting"].all()
+    assert not df[df.frame == 19]["coasting"].any()
+    with pytest.raises(Zf3dError):
+        track(blank, 3, {}, np.random.default_rng(0), background=bg)
+    with pytest.raises(Zf3dError):
+        track(frames, 0, {}, np.random.default_rng(0), background=bg)
+    with pytest.raises(Zf3dError):
+        track([np.zeros((220, 320, 3), np.uint8)], 3, {}, np.random.default_rng(0), background=bg)
+
+
+@pytest.mark.skipif(not (DATA / "fasttrack").is_dir(), reason=f"no real data at {DATA}")
+def test_fasttrack_real_data():
+    from zf3d.io.video import FrameSource
+
+    src = FrameSource(DATA / "fasttrack" / "images")
+    df = track_source(src, 14, {})
+    assert (df.groupby("frame").size() == 14).all()
+    assert df["frame"].nunique() == 200
+    ref = pd.read_csv(DATA / "fasttrack" / "tracking.txt", sep="\t")
+    within, pairs = [], []
+    for f, g in ref.groupby("imageNumber"):
+        e = df[df.frame == f]
+        d = np.linalg.norm(
+            e[["x", "y"]].to_numpy()[:, None] - g[["xBody", "yBody"]].to_numpy()[None], axis=-1
+        )
+        r, c = linear_sum_assignment(d)
+        ok = d[r, c] < 5.0
+        pairs += [(e.id.iloc[i], g.id.iloc[j]) for i, j, o in zip(r, c, ok, strict=True) if o]
+        if len(g) == 14:
+            within.append(ok.mean())
+    assert np.mean(within) >= 0.9
+    # identity: share of matched points whose reference id is their tracker id's majority
+    p = pd.DataFrame(pairs, columns=["tid", "rid"])
+    major = p.groupby("tid")["rid"].agg(lambda s: s.value_counts().index[0])
+    assert (p["rid"] == p["tid"].map(major)).mean() >= 0.7  # measured 0.84 (seed 0)

@@ -1,0 +1,260 @@
+"""Fish detection: median background, foreground mask, blobs with PCA ellipses.
+
+Coordinates are image pixels: ``x`` along columns, ``y`` along rows (pointing down), pixel
+``(row, col)`` has its centre at ``(x, y) = (col, row)``. Angles are in degrees in the same
+frame (positive from +x towards +y), matching :func:`cv2.ellipse`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from zf3d.errors import Zf3dError
+
+log = logging.getLogger(__name__)
+
+BLOB_COLUMNS = ["label", "x", "y", "area", "major", "minor", "angle"]
+
+
+def _check_stack(frames: np.ndarray) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or frames.shape[0] < 1:
+        raise Zf3dError(
+            f"frames: expected a stack of grey images (n, height, width), got shape {frames.shape}"
+        )
+    return frames
+
+
+def estimate_background(frames: np.ndarray) -> np.ndarray:
+    """Per-pixel median of sampled frames.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (n, h, w), uint8
+        Frames sampled over the video (e.g. evenly spaced). A fish that rests is removed
+        as long as it is elsewhere in more than half of the samples.
+
+    Returns
+    -------
+    ndarray, shape (h, w), float32
+        Background grey level.
+    """
+    frames = _check_stack(frames)
+    return np.median(frames, axis=0).astype(np.float32)
+
+
+def polarity(frames: np.ndarray, background: np.ndarray) -> str:
+    """Whether the fish are darker or brighter than the background.
+
+    Noise is symmetric around the background while fish sit on one side: compare the
+    extreme (99.9th percentile) negative and positive deviations.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (n, h, w) or (h, w), uint8
+    background : ndarray, shape (h, w)
+
+    Returns
+    -------
+    str
+        ``"dark"`` or ``"bright"``.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim == 2:
+        frames = frames[None]
+    frames = _check_stack(frames)
+    background = np.asarray(background, dtype=np.float32)
+    if frames.shape[1:] != background.shape:
+        raise Zf3dError(
+            f"background shape {background.shape} differs from the frames' {frames.shape[1:]}"
+        )
+    diff = frames.astype(np.float32) - background[None]
+    bright = float(np.percentile(diff, 99.9))
+    dark = float(np.percentile(-diff, 99.9))
+    return "dark" if dark >= bright else "bright"
+
+
+def foreground_mask(
+    frame: np.ndarray,
+    background: np.ndarray,
+    threshold: float,
+    polarity: str,
+    open_size: int = 2,
+) -> np.ndarray:
+    """Pixels that differ from the background by more than ``threshold`` on the fish side.
+
+    Parameters
+    ----------
+    frame : ndarray, shape (h, w), uint8
+    background : ndarray, shape (h, w), float
+    threshold : float
+        Grey levels.
+    polarity : {"dark", "bright"}
+    open_size : int
+        Side of the square opening kernel, px (1 disables). The default 2 removes single-pixel
+        speckle and keeps thin (3 px) tails; a 3 x 3 closing then fills pinholes.
+
+    Returns
+    -------
+    ndarray, shape (h, w), bool
+    """
+    frame = np.asarray(frame)
+    if frame.ndim != 2:
+        raise Zf3dError(f"frame: expected a grey image (height, width), got shape {frame.shape}")
+    if frame.shape != np.shape(background):
+        raise Zf3dError(
+            f"frame shape {frame.shape} differs from the background's {np.shape(background)}"
+        )
+    if polarity not in ("dark", "bright"):
+        raise Zf3dError(f"polarity {polarity!r}: expected 'dark' or 'bright'")
+    diff = frame.astype(np.float32) - np.asarray(background, dtype=np.float32)
+    if polarity == "dark":
+        diff = -diff
+    mask = (diff > threshold).astype(np.uint8)
+    if open_size > 1:
+        # erode and dilate with opposite anchors so that even-sized kernels do not shift
+        k = np.ones((open_size, open_size), np.uint8)
+        mask = cv2.erode(mask, k, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        mask = cv2.dilate(mask, k, anchor=(open_size - 1, open_size - 1))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    return mask.astype(bool)
+
+
+def ellipse_from_moments(
+    n: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    sxx: np.ndarray,
+    sxy: np.ndarray,
+    syy: np.ndarray,
+) -> tuple[np.ndarray, ...]:
+    """PCA ellipses from raw pixel moments (vectorised over blobs).
+
+    Parameters
+    ----------
+    n, sx, sy, sxx, sxy, syy : ndarray, shape (k,)
+        Pixel count and sums of x, y, x^2, xy, y^2 per blob.
+
+    Returns
+    -------
+    cx, cy, major, minor, angle : ndarray, shape (k,)
+        Centroid (px), full axis lengths ``4 sqrt(eigenvalue)`` (px) and the major axis
+        angle in (-90, 90] deg.
+    """
+    n = np.maximum(np.asarray(n, dtype=np.float64), 1.0)
+    cx, cy = sx / n, sy / n
+    vxx = np.maximum(sxx / n - cx * cx, 0.0)
+    vyy = np.maximum(syy / n - cy * cy, 0.0)
+    vxy = sxy / n - cx * cy
+    half_tr = 0.5 * (vxx + vyy)
+    disc = np.sqrt((0.5 * (vxx - vyy)) ** 2 + vxy**2)
+    l1 = half_tr + disc
+    l2 = np.maximum(half_tr - disc, 0.0)
+    angle = np.degrees(0.5 * np.arctan2(2.0 * vxy, vxx - vyy))
+    angle = np.where(angle <= -90.0, angle + 180.0, angle)
+    return cx, cy, 4.0 * np.sqrt(l1), 4.0 * np.sqrt(l2), angle
+
+
+def ellipse_pca(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float, float, float, float]:
+    """Ellipse of a set of pixels by principal component analysis.
+
+    Parameters
+    ----------
+    xs, ys : ndarray, shape (m,)
+        Pixel coordinates, px.
+
+    Returns
+    -------
+    cx, cy : float
+        Centroid, px.
+    major, minor : float
+        FULL axis lengths, px: ``4 sqrt(eigenvalue)`` (a uniform ellipse with semi-axis
+        ``s`` has variance ``s^2 / 4`` along that axis).
+    angle : float
+        Direction of the major axis, deg, in (-90, 90].
+    """
+    xs = np.asarray(xs, dtype=np.float64).ravel()
+    ys = np.asarray(ys, dtype=np.float64).ravel()
+    if xs.size == 0 or xs.size != ys.size:
+        raise Zf3dError(f"ellipse_pca: need equal, non-empty xs and ys (got {xs.size}, {ys.size})")
+    # centre first for numerical accuracy
+    x0, y0 = xs.mean(), ys.mean()
+    dx, dy = xs - x0, ys - y0
+    out = ellipse_from_moments(
+        np.array([xs.size]),
+        np.array([dx.sum()]),
+        np.array([dy.sum()]),
+        np.array([(dx * dx).sum()]),
+        np.array([(dx * dy).sum()]),
+        np.array([(dy * dy).sum()]),
+    )
+    cx, cy, major, minor, angle = (float(v[0]) for v in out)
+    return cx + x0, cy + y0, major, minor, angle
+
+
+def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFrame]:
+    """Connected components of a foreground mask with their PCA ellipses.
+
+    Parameters
+    ----------
+    mask : ndarray, shape (h, w), bool
+    min_area : int
+        Components with fewer pixels are dropped (noise), px.
+
+    Returns
+    -------
+    labels : ndarray, shape (h, w), int32
+        0 = background, 1..k = kept blobs (renumbered contiguously).
+    blobs : DataFrame
+        One row per kept blob, in label order: ``label, x, y`` (centroid, px), ``area`` (px),
+        ``major, minor`` (full axes, px), ``angle`` (deg, (-90, 90]).
+    """
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise Zf3dError(f"mask: expected (height, width), got shape {mask.shape}")
+    n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(
+        mask.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S
+    )
+    area = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
+    keep = area >= max(int(min_area), 1)
+    keep[0] = False
+    remap = np.zeros(n_lab, dtype=np.int32)
+    k = int(keep.sum())
+    remap[keep] = np.arange(1, k + 1, dtype=np.int32)
+    labels = remap[lab]
+    if k == 0:
+        return labels, pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
+            {"label": np.int32, "area": np.int64}
+        )
+    ys, xs = np.nonzero(labels)
+    lv = labels[ys, xs]
+    # moments about each blob's bounding-box corner, for numerical accuracy
+    x0 = stats[keep, cv2.CC_STAT_LEFT].astype(np.float64)
+    y0 = stats[keep, cv2.CC_STAT_TOP].astype(np.float64)
+    dx = xs - x0[lv - 1]
+    dy = ys - y0[lv - 1]
+    m = k + 1
+
+    def bc(w):
+        return np.bincount(lv, weights=w, minlength=m)[1:]
+
+    cnt = np.bincount(lv, minlength=m)[1:]
+    cx, cy, major, minor, angle = ellipse_from_moments(
+        cnt, bc(dx), bc(dy), bc(dx * dx), bc(dx * dy), bc(dy * dy)
+    )
+    blobs = pd.DataFrame(
+        {
+            "label": np.arange(1, k + 1, dtype=np.int32),
+            "x": cx + x0,
+            "y": cy + y0,
+            "area": cnt.astype(np.int64),
+            "major": major,
+            "minor": minor,
+            "angle": angle,
+        }
+    )
+    return labels, blobs

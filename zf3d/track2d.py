@@ -1,0 +1,842 @@
+"""2D multi-fish tracking with a joint particle filter (Cong et al., particle-filter-zebrafish).
+
+The method, per frame:
+
+1. **Predict** (eq. 3-7): each fish's particles move by a step ``L ~ N(L_t, sigma_v^2)``
+   along the head direction turned by ``theta ~ theta_t + double Gaussian``, with ``L_t``
+   from the third-order (velocity, acceleration, jerk) model of the fish's last steps and
+   ``theta_t = d (delta_{t-1} - delta_{t-2})``. Particle orientations ``delta`` are drawn
+   around ``delta_{t-1} + theta_t``.
+2. **Score** (eq. 8): a particle's ellipse ``(lx, ly, a-bar, b-bar, delta)`` is sampled by a
+   fixed sunflower pattern of points in the unit disc; the fraction of points on a blob is
+   the particle's weight for that blob.
+3. **Joint assignment** (eq. 2): ``S[i, k]`` = summed weight of fish ``i``'s particles on
+   blob ``k``; fish are assigned to blobs (with capacities) maximising the total score by
+   :func:`scipy.optimize.linear_sum_assignment`, which is the best of the paper's ``m!``
+   linking hypotheses (see :func:`hypotheses_bruteforce`).
+4. **Update**: a fish alone in its blob snaps to the blob's centroid and PCA ellipse and
+   updates its mean length / width; fish sharing a blob take the weighted particle mean;
+   particles are resampled (systematic).
+
+Units: positions and lengths in px (x along columns, y down the rows), angles in deg in the
+image frame, time in frames. ``major``/``minor`` are full axis lengths.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Iterable
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+from tqdm import tqdm
+
+from zf3d.detect import estimate_background, find_blobs, foreground_mask, polarity
+from zf3d.errors import Zf3dError
+
+log = logging.getLogger(__name__)
+
+DEFAULTS: dict = {
+    "particles": 200,
+    "seed": 0,
+    "threshold": 25.0,
+    "polarity": "auto",
+    "min_area_px": 15,
+    "background_frames": 60,
+    "sigma_v_px": 3.885,
+    "sigma_theta1_deg": 1.478,
+    "sigma_theta2_deg": 7.271,
+    "theta_mix": 0.5,
+    "turn_decay": 0.5,
+}
+
+OUTPUT_COLUMNS = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting"]
+
+N_POINTS = 80  # sample points per particle ellipse
+EXTRA_SLOT_PENALTY = 0.3  # score cost of each fish beyond a blob's area-estimated capacity
+PROXIMITY_BONUS = 0.05  # score for a blob near the fish's prediction (re-acquires lost fish)
+PROXIMITY_OFFSET = 0.01  # so that far blobs score below coasting (0)
+JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
+HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
+MAX_STEP_GAIN = 1.5  # L_t is clipped to [0, MAX_STEP_GAIN * max(last three steps)]
+BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers from bad predictions)
+SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
+SPLIT_BLEND = 0.5  # merged fish: estimate = blend of particle mean and its split-pixel centroid
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def params_with_defaults(params: dict | None) -> dict:
+    """The ``track2d`` parameters with defaults filled in and values checked.
+
+    Raises
+    ------
+    Zf3dError
+        Unknown key or out-of-range value.
+    """
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(DEFAULTS))
+    if unknown:
+        raise Zf3dError(
+            f"track2d: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(DEFAULTS)}"
+        )
+    p = {**DEFAULTS, **params}
+    checks = [
+        ("particles", int(p["particles"]) >= 10, "an integer >= 10"),
+        ("seed", float(p["seed"]) == int(p["seed"]), "an integer"),
+        ("threshold", float(p["threshold"]) > 0, "> 0"),
+        ("polarity", p["polarity"] in ("dark", "bright", "auto"), "dark, bright or auto"),
+        ("min_area_px", int(p["min_area_px"]) >= 1, "an integer >= 1"),
+        ("background_frames", int(p["background_frames"]) >= 3, "an integer >= 3"),
+        ("sigma_v_px", float(p["sigma_v_px"]) > 0, "> 0"),
+        ("sigma_theta1_deg", float(p["sigma_theta1_deg"]) > 0, "> 0"),
+        ("sigma_theta2_deg", float(p["sigma_theta2_deg"]) > 0, "> 0"),
+        ("theta_mix", 0 <= float(p["theta_mix"]) <= 1, "in [0, 1]"),
+        ("turn_decay", 0 <= float(p["turn_decay"]) <= 1, "in [0, 1]"),
+    ]
+    for key, ok, want in checks:
+        if not ok:
+            raise Zf3dError(f"track2d.{key} = {p[key]!r}: must be {want}")
+    return p
+
+
+# ----------------------------------------------------------------------------- pure functions
+
+
+def wrap180(angle: np.ndarray) -> np.ndarray:
+    """Wrap angles to (-180, 180] deg."""
+    a = np.mod(np.asarray(angle, dtype=np.float64) + 180.0, 360.0) - 180.0
+    return np.where(a == -180.0, 180.0, a)
+
+
+def head_direction(axis_deg: np.ndarray, ref_deg: np.ndarray) -> np.ndarray:
+    """Resolve an axial angle (180 deg ambiguous) to the direction closest to ``ref_deg``.
+
+    Parameters
+    ----------
+    axis_deg, ref_deg : ndarray, shape (n,)
+        Body axis and reference direction (motion or previous head), deg.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Head direction, deg in (-180, 180].
+    """
+    axis = wrap180(axis_deg)
+    flip = np.abs(wrap180(axis - ref_deg)) > 90.0
+    return wrap180(np.where(flip, axis + 180.0, axis))
+
+
+def predict_step_length(steps: np.ndarray) -> np.ndarray:
+    """Step length of the third-order motion model, eq. (4).
+
+    ``L_t = s1 + (s1 - s2) + (s1 - 2 s2 + s3) / 2`` (last step + velocity change +
+    half the acceleration change), clipped to ``[0, 1.5 max(s1, s2, s3)]``.
+
+    Parameters
+    ----------
+    steps : ndarray, shape (..., 3)
+        The last step lengths ``s1`` (most recent), ``s2``, ``s3``, px/frame.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        Predicted step length, px/frame.
+    """
+    steps = np.asarray(steps, dtype=np.float64)
+    s1, s2, s3 = steps[..., 0], steps[..., 1], steps[..., 2]
+    pred = s1 + (s1 - s2) + 0.5 * (s1 - 2.0 * s2 + s3)
+    return np.clip(pred, 0.0, MAX_STEP_GAIN * steps.max(axis=-1))
+
+
+def sample_turn(
+    rng: np.random.Generator, size, sigma1_deg: float, sigma2_deg: float, mix: float
+) -> np.ndarray:
+    """Zero-mean draws from the double Gaussian turning distribution, deg.
+
+    With probability ``mix`` from ``N(0, sigma1^2)``, else from ``N(0, sigma2^2)``; the
+    standard deviation is ``sqrt(mix sigma1^2 + (1 - mix) sigma2^2)``.
+    """
+    narrow = rng.random(size) < mix
+    return rng.standard_normal(size) * np.where(narrow, sigma1_deg, sigma2_deg)
+
+
+def predict(
+    pos: np.ndarray,
+    delta: np.ndarray,
+    step_mean: np.ndarray,
+    turn_mean: np.ndarray,
+    params: dict,
+    rng: np.random.Generator,
+    broad_sigma: np.ndarray | None = None,
+    broad_all: np.ndarray | None = None,
+    broad_fraction: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move particles by the hybrid motion model, eq. (3)-(7).
+
+    Parameters
+    ----------
+    pos : ndarray, shape (n, P, 2)
+        Particle positions at t-1, px.
+    delta : ndarray, shape (n, P)
+        Particle head directions at t-1, deg.
+    step_mean : ndarray, shape (n,)
+        Predicted step length ``L_t`` per fish, px/frame.
+    turn_mean : ndarray, shape (n,)
+        Predicted signed turn ``theta_t`` per fish, deg.
+    params : dict
+        ``sigma_v_px``, ``sigma_theta1_deg``, ``sigma_theta2_deg``, ``theta_mix``.
+    rng : numpy.random.Generator
+    broad_sigma : ndarray, shape (n,), optional
+        Std of a broad isotropic prior around each particle's last position, px (orientation
+        std ``sigma_theta2``). Without it, only the motion model is used.
+    broad_all : ndarray, shape (n,), bool, optional
+        Fish whose history is too short: all their particles use the broad prior.
+    broad_fraction : float
+        Fraction of every fish's particles drawn from the broad prior anyway, a safety net
+        against a wrong motion prediction.
+
+    Returns
+    -------
+    pos, delta : ndarray, shapes (n, P, 2) and (n, P)
+        Predicted particle positions (px) and head directions (deg, (-180, 180]).
+    """
+    n, n_part = delta.shape
+    s1, s2, mix = params["sigma_theta1_deg"], params["sigma_theta2_deg"], params["theta_mix"]
+    step = step_mean[:, None] + params["sigma_v_px"] * rng.standard_normal((n, n_part))
+    move_dir = np.radians(delta + turn_mean[:, None] + sample_turn(rng, (n, n_part), s1, s2, mix))
+    new_delta = wrap180(delta + turn_mean[:, None] + sample_turn(rng, (n, n_part), s1, s2, mix))
+    new_pos = pos + step[..., None] * np.stack([np.cos(move_dir), np.sin(move_dir)], axis=-1)
+    new_pos = new_pos + JITTER_PX * rng.standard_normal(new_pos.shape)
+    if broad_sigma is not None:
+        sig = np.broadcast_to(np.asarray(broad_sigma, dtype=np.float64), (n,))
+        broad = rng.random((n, n_part)) < broad_fraction
+        if broad_all is not None:
+            broad |= np.asarray(broad_all, dtype=bool)[:, None]
+        if broad.any():
+            sig_p = np.broadcast_to(sig[:, None], (n, n_part))[broad]
+            nb = int(broad.sum())
+            new_pos[broad] = pos[broad] + sig_p[:, None] * rng.standard_normal((nb, 2))
+            new_delta[broad] = wrap180(delta[broad] + s2 * rng.standard_normal(nb))
+    return new_pos, new_delta
+
+
+def unit_disc_points(m: int = N_POINTS) -> np.ndarray:
+    """``m`` evenly spread points in the unit disc (sunflower / Fibonacci pattern), shape (m, 2)."""
+    j = np.arange(m) + 0.5
+    r = np.sqrt(j / m)
+    phi = j * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+
+
+def ellipse_points(
+    pos: np.ndarray, major: np.ndarray, minor: np.ndarray, angle_deg: np.ndarray, unit: np.ndarray
+) -> np.ndarray:
+    """Sample points of ellipses, vectorised over fish and particles.
+
+    Parameters
+    ----------
+    pos : ndarray, shape (..., 2)
+        Centres, px.
+    major, minor : ndarray, broadcastable to ``pos.shape[:-1]``
+        Full axis lengths, px.
+    angle_deg : ndarray, shape ``pos.shape[:-1]``
+        Major axis direction, deg.
+    unit : ndarray, shape (m, 2)
+        Points in the unit disc.
+
+    Returns
+    -------
+    ndarray, shape (..., m, 2)
+        Points, px.
+    """
+    th = np.radians(angle_deg)[..., None]
+    c, s = np.cos(th), np.sin(th)
+    u = unit[:, 0] * (0.5 * np.asarray(major))[..., None]
+    v = unit[:, 1] * (0.5 * np.asarray(minor))[..., None]
+    x = pos[..., 0, None] + c * u - s * v
+    y = pos[..., 1, None] + s * u + c * v
+    return np.stack([x, y], axis=-1)
+
+
+def lookup_labels(labels: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Label image values at rounded points; points outside the image read 0 (background).
+
+    Parameters
+    ----------
+    labels : ndarray, shape (h, w), int
+    pts : ndarray, shape (..., 2)
+        ``(x, y)`` points, px.
+
+    Returns
+    -------
+    ndarray, shape ``pts.shape[:-1]``, int32
+    """
+    h, w = labels.shape
+    xi = np.rint(pts[..., 0]).astype(np.intp)
+    yi = np.rint(pts[..., 1]).astype(np.intp)
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    out = labels[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
+    return np.where(inside, out, 0).astype(np.int32)
+
+
+def weigh(point_labels: np.ndarray, blob_label: np.ndarray) -> np.ndarray:
+    """Particle weights of eq. (8): fraction of each ellipse's points on the fish's blob.
+
+    Parameters
+    ----------
+    point_labels : ndarray, shape (n, P, m), int
+        Labels under each particle's sample points (0 = background).
+    blob_label : ndarray, shape (n,), int
+        Label of the blob assigned to each fish; <= 0 = none (all weights 0).
+
+    Returns
+    -------
+    ndarray, shape (n, P), float
+        Weights in [0, 1] (unnormalised).
+    """
+    blob_label = np.asarray(blob_label)
+    frac = (point_labels == blob_label[:, None, None]).mean(axis=-1)
+    return np.where(blob_label[:, None] > 0, frac, 0.0)
+
+
+def blob_scores(point_labels: np.ndarray, n_blobs: int) -> np.ndarray:
+    """Score ``S[i, k]``: mean over fish ``i``'s particles of the fraction of points on blob k+1.
+
+    Parameters
+    ----------
+    point_labels : ndarray, shape (n, P, m), int
+    n_blobs : int
+        Blob labels are 1..n_blobs.
+
+    Returns
+    -------
+    ndarray, shape (n, n_blobs), float in [0, 1]
+        (The paper's summed particle weights, divided by the particle count.)
+    """
+    n, n_part, m = point_labels.shape
+    fish = np.repeat(np.arange(n), n_part * m)
+    idx = fish * (n_blobs + 1) + point_labels.ravel()
+    counts = np.bincount(idx, minlength=n * (n_blobs + 1)).reshape(n, n_blobs + 1)
+    return counts[:, 1:] / float(n_part * m)
+
+
+def assign_blobs(
+    scores: np.ndarray,
+    capacity: np.ndarray,
+    extra_penalty: float = EXTRA_SLOT_PENALTY,
+    coast_score: float = 0.0,
+) -> np.ndarray:
+    """Best joint fish-to-blob assignment (eq. 2) by the Hungarian algorithm.
+
+    Each blob ``k`` is replicated into slots; the first ``capacity[k]`` slots score
+    ``scores[:, k]``, the ``j``-th extra slot scores ``scores[:, k] - j * extra_penalty``.
+    Each fish may instead coast (score ``coast_score``).
+
+    Parameters
+    ----------
+    scores : ndarray, shape (n, K)
+    capacity : ndarray, shape (K,), int >= 1
+        Estimated fish per blob.
+    extra_penalty, coast_score : float
+
+    Returns
+    -------
+    ndarray, shape (n,), int
+        Blob index 0..K-1 per fish, -1 = coasting.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    n, k = scores.shape
+    capacity = np.maximum(np.asarray(capacity, dtype=np.int64), 1)
+    slot_blob, slot_pen = [], []
+    for b in range(k):
+        n_slots = int(min(n, capacity[b] + 3))
+        j = np.arange(n_slots)
+        slot_blob.append(np.full(n_slots, b))
+        slot_pen.append(np.maximum(j - capacity[b] + 1, 0) * extra_penalty)
+    if k:
+        slot_blob = np.concatenate(slot_blob)
+        slot_pen = np.concatenate(slot_pen)
+        value = scores[:, slot_blob] - slot_pen[None, :]
+    else:
+        slot_blob = np.zeros(0, dtype=np.int64)
+        value = np.zeros((n, 0))
+    value = np.concatenate([value, np.full((n, n), coast_score)], axis=1)
+    rows, cols = linear_sum_assignment(value, maximize=True)
+    out = np.full(n, -1, dtype=np.int64)
+    is_blob = cols < slot_blob.size
+    out[rows[is_blob]] = slot_blob[cols[is_blob]]
+    return out
+
+
+def hypotheses_bruteforce(scores: np.ndarray) -> tuple[np.ndarray, float]:
+    """The paper's enumeration of all ``m!`` linking hypotheses (for checking; m <= 6).
+
+    Parameters
+    ----------
+    scores : ndarray, shape (m, K), K >= m
+        ``scores[i, k]``: summed particle weights of fish ``i`` on observation ``k``.
+
+    Returns
+    -------
+    cols : ndarray, shape (m,), int
+        Observation per fish of the best hypothesis (one fish per observation).
+    total : float
+        Its summed score.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    m, k = scores.shape
+    if m > 6 or k < m:
+        raise Zf3dError(f"hypotheses_bruteforce: need m <= 6 and K >= m, got m={m}, K={k}")
+    best, best_cols = -np.inf, None
+    rows = np.arange(m)
+    for perm in itertools.permutations(range(k), m):
+        total = scores[rows, perm].sum()
+        if total > best:
+            best, best_cols = total, perm
+    return np.asarray(best_cols, dtype=np.int64), float(best)
+
+
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Systematic resampling, vectorised over rows.
+
+    Parameters
+    ----------
+    weights : ndarray, shape (n, P) or (P,)
+        Non-negative weights (normalised per row here).
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    ndarray, same shape, int
+        Indices into each row; particle ``r`` appears ``floor(P w_r)`` or ``ceil(P w_r)`` times.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    single = w.ndim == 1
+    w = np.atleast_2d(w)
+    n, n_part = w.shape
+    tot = w.sum(axis=1, keepdims=True)
+    if np.any(tot <= 0) or np.any(w < 0):
+        raise Zf3dError("systematic_resample: weights must be >= 0 with a positive sum per row")
+    cdf = np.cumsum(w / tot, axis=1)
+    cdf[:, -1] = 1.0
+    u = (rng.random((n, 1)) + np.arange(n_part)[None, :]) / n_part
+    off = np.arange(n)[:, None]
+    idx = np.searchsorted((cdf + off).ravel(), (u + off).ravel(), side="right")
+    idx = np.minimum(idx.reshape(n, n_part) - off * n_part, n_part - 1)
+    return idx[0] if single else idx
+
+
+def split_blob(
+    xs: np.ndarray,
+    ys: np.ndarray,
+    centres: np.ndarray,
+    major: np.ndarray,
+    minor: np.ndarray,
+    angle_deg: np.ndarray,
+    n_iter: int = SPLIT_ITERATIONS,
+) -> np.ndarray:
+    """Share a merged blob's pixels among the fish predicted in it.
+
+    Each pixel goes to the fish whose ellipse (centre, full axes, axis angle) is nearest in
+    the ellipse's own normalised (Mahalanobis-like) distance; the centres then move to the
+    centroids of their pixels and the split is repeated ``n_iter`` times.
+
+    Parameters
+    ----------
+    xs, ys : ndarray, shape (q,)
+        Blob pixels, px.
+    centres : ndarray, shape (m, 2)
+        Predicted fish centres, px.
+    major, minor, angle_deg : ndarray, shape (m,)
+        Predicted full axes (px) and axis angles (deg).
+
+    Returns
+    -------
+    ndarray, shape (q,), int
+        Owner 0..m-1 of every pixel.
+    """
+    c = np.array(centres, dtype=np.float64)
+    th = np.radians(angle_deg)
+    cos, sin = np.cos(th)[:, None], np.sin(th)[:, None]
+    sa = np.maximum(0.5 * np.asarray(major, float), 1.0)[:, None]
+    sb = np.maximum(0.5 * np.asarray(minor, float), 1.0)[:, None]
+    owner = np.zeros(xs.size, dtype=np.int64)
+    m = c.shape[0]
+    for _ in range(max(1, n_iter)):
+        dx = xs[None, :] - c[:, 0, None]
+        dy = ys[None, :] - c[:, 1, None]
+        u = (cos * dx + sin * dy) / sa
+        v = (-sin * dx + cos * dy) / sb
+        owner = np.argmin(u * u + v * v, axis=0)
+        cnt = np.bincount(owner, minlength=m)
+        have = cnt > 0
+        c[have, 0] = np.bincount(owner, weights=xs, minlength=m)[have] / cnt[have]
+        c[have, 1] = np.bincount(owner, weights=ys, minlength=m)[have] / cnt[have]
+    return owner
+
+
+def allocate_fish(areas: np.ndarray, n_fish: int) -> np.ndarray:
+    """Share ``n_fish`` among blobs in proportion to their areas (D'Hondt highest averages).
+
+    Returns
+    -------
+    ndarray, shape (K,), int
+        Fish per blob; sums to ``n_fish``.
+    """
+    areas = np.asarray(areas, dtype=np.float64)
+    count = np.zeros(areas.size, dtype=np.int64)
+    for _ in range(n_fish):
+        count[np.argmax(areas / (count + 1))] += 1
+    return count
+
+
+# ----------------------------------------------------------------------------- tracker
+
+
+class ParticleTracker:
+    """Joint particle filter over ``n_fish`` identities; feed it one frame's blobs at a time.
+
+    Parameters
+    ----------
+    n_fish : int
+        Number of fish (identities 0..n_fish-1, never more).
+    params : dict
+        ``track2d`` parameters (defaults applied).
+    rng : numpy.random.Generator
+        Source of every random draw.
+    """
+
+    HIST = 4  # positions kept (3 steps)
+
+    def __init__(self, n_fish: int, params: dict, rng: np.random.Generator) -> None:
+        if int(n_fish) != n_fish or n_fish < 1:
+            raise Zf3dError(f"n_fish = {n_fish!r}: must be a positive integer")
+        self.n = int(n_fish)
+        self.p = params_with_defaults(params)
+        self.rng = rng
+        self.n_part = int(self.p["particles"])
+        self.unit = unit_disc_points(N_POINTS)
+        self.initialised = False
+
+    # -- helpers
+    def _capacity(self, areas: np.ndarray) -> np.ndarray:
+        return np.maximum(1, np.floor(areas / self.area_ref + 0.3)).astype(np.int64)
+
+    def _init(self, blobs: pd.DataFrame) -> bool:
+        areas = blobs["area"].to_numpy(float)
+        if areas.size == 0:
+            return False
+        self.area_ref = float(np.median(areas))
+        if self._capacity(areas).sum() < self.n:
+            return False
+        count = allocate_fish(areas, self.n)
+        n, P = self.n, self.n_part
+        bx, by = blobs["x"].to_numpy(), blobs["y"].to_numpy()
+        bmaj, bmin, bang = (blobs[c].to_numpy(float) for c in ("major", "minor", "angle"))
+        single = count == 1
+        ref_a = float(np.median(bmaj[single])) if single.any() else float(np.median(bmaj))
+        ref_b = float(np.median(bmin[single])) if single.any() else float(np.median(bmin))
+        xs, ys, a, b, ang = [], [], [], [], []
+        for k in np.flatnonzero(count):
+            c = int(count[k])
+            t = ((np.arange(c) + 0.5) / c - 0.5) * (bmaj[k] if c > 1 else 0.0)
+            th = np.radians(bang[k])
+            xs.extend(bx[k] + t * np.cos(th))
+            ys.extend(by[k] + t * np.sin(th))
+            a.extend([bmaj[k] if c == 1 else ref_a] * c)
+            b.extend([bmin[k] if c == 1 else ref_b] * c)
+            ang.extend([bang[k]] * c)
+        est = np.stack([xs, ys], axis=-1)
+        self.a = np.asarray(a, float)
+        self.b = np.asarray(b, float)
+        self.n_obs = single[np.repeat(np.flatnonzero(count), count[count > 0])].astype(float)
+        self.head = wrap180(np.asarray(ang, float))
+        self.pos_hist = np.repeat(est[:, None, :], self.HIST, axis=1)  # (n, H, 2), [0] newest
+        self.ang_hist = np.repeat(self.head[:, None], 2, axis=1)  # (n, 2)
+        self.hist_len = np.ones(n, dtype=np.int64)
+        self.coast_count = np.zeros(n, dtype=np.int64)
+        self.prev_n_in = np.ones(n, dtype=np.int64)
+        self.pos = np.repeat(est[:, None, :], P, axis=1)
+        self.delta = np.repeat(self.head[:, None], P, axis=1)
+        self.initialised = True
+        log.info("initialised %d fish on %d blobs", n, int((count > 0).sum()))
+        return True
+
+    def _out_init(self, blobs: pd.DataFrame) -> dict:
+        # the initial frame: report the placement directly
+        d = np.linalg.norm(
+            self.pos_hist[:, 0, None, :] - blobs[["x", "y"]].to_numpy()[None], axis=-1
+        )
+        k = d.argmin(axis=1)
+        n_in = np.bincount(k, minlength=len(blobs))[k]
+        return {
+            "x": self.pos_hist[:, 0, 0].copy(),
+            "y": self.pos_hist[:, 0, 1].copy(),
+            "major": self.a.copy(),
+            "minor": self.b.copy(),
+            "angle": self.head.copy(),
+            "n_in_blob": n_in,
+            "coasting": np.zeros(self.n, dtype=bool),
+        }
+
+    def update(self, labels: np.ndarray, blobs: pd.DataFrame) -> dict | None:
+        """Process one frame.
+
+        Parameters
+        ----------
+        labels : ndarray, shape (h, w), int32
+            Blob label image from :func:`zf3d.detect.find_blobs`.
+        blobs : DataFrame
+            Blob table from :func:`zf3d.detect.find_blobs`.
+
+        Returns
+        -------
+        dict of ndarray, shape (n_fish,) each, or None
+            ``x, y, major, minor, angle, n_in_blob, coasting``; None before initialisation.
+        """
+        if not self.initialised:
+            return self._out_init(blobs) if self._init(blobs) else None
+        n, p, rng = self.n, self.p, self.rng
+        K = len(blobs)
+        bxy = blobs[["x", "y"]].to_numpy(float)
+        barea = blobs["area"].to_numpy(float)
+
+        # ---- predict
+        steps = np.linalg.norm(np.diff(self.pos_hist, axis=1), axis=-1)  # (n, 3) newest first
+        step_mean = predict_step_length(steps)
+        turn_mean = p["turn_decay"] * wrap180(self.ang_hist[:, 0] - self.ang_hist[:, 1])
+        short = self.hist_len < self.HIST
+        step_mean = np.where(short, 0.0, step_mean)
+        turn_mean = np.where(self.hist_len < 2, 0.0, turn_mean)
+        broad = np.maximum(2.0 * p["sigma_v_px"], 0.5 * self.a) * (1.0 + self.coast_count)
+        self.pos, self.delta = predict(
+            self.pos, self.delta, step_mean, turn_mean, p, rng, broad, short, BROAD_FRACTION
+        )
+
+        # ---- score particles against blobs, assign fish to blobs
+        pts = ellipse_points(self.pos, self.a[:, None], self.b[:, None], self.delta, self.unit)
+        plab = lookup_labels(labels, pts)  # (n, P, m)
+        assigned = np.full(n, -1, dtype=np.int64)
+        if K:
+            S = blob_scores(plab, K)
+            pred = self.pos.mean(axis=1)
+            gate = np.maximum(self.a, 4.0) * (1.5 + 0.5 * np.minimum(self.coast_count, 10))
+            d2 = ((pred[:, None, :] - bxy[None]) ** 2).sum(-1)
+            prox = PROXIMITY_BONUS * np.exp(-0.5 * d2 / gate[:, None] ** 2) - PROXIMITY_OFFSET
+            assigned = assign_blobs(S + prox, self._capacity(barea))
+        counts = np.bincount(assigned[assigned >= 0], minlength=max(K, 1))
+        n_in_blob = np.where(assigned >= 0, counts[np.maximum(assigned, 0)], 0)
+
+        # ---- several fish in one blob: split its pixels with the predicted ellipses
+        fish_label = assigned + 1
+        merged_blobs = np.flatnonzero(counts > 1) if K else np.zeros(0, dtype=np.int64)
+        if merged_blobs.size:
+            w0 = weigh(plab, fish_label) + 1e-12
+            w0 = w0 / w0.sum(axis=1, keepdims=True)
+            c0 = (w0[..., None] * self.pos).sum(axis=1)
+            ang0 = self.delta[np.arange(n), w0.argmax(axis=1)]
+            sub = labels.copy()
+            split_c = np.full((n, 2), np.nan)
+            ys, xs = np.nonzero(labels)
+            lv = labels[ys, xs]
+            for k in merged_blobs:
+                fish = np.flatnonzero(assigned == k)
+                sel = lv == k + 1
+                owner = split_blob(
+                    xs[sel].astype(float),
+                    ys[sel].astype(float),
+                    c0[fish],
+                    self.a[fish],
+                    self.b[fish],
+                    ang0[fish],
+                )
+                sub[ys[sel], xs[sel]] = K + 1 + fish[owner]
+                fish_label[fish] = K + 1 + fish
+                cnt = np.bincount(owner, minlength=fish.size)
+                have = cnt > 0
+                split_c[fish[have], 0] = np.bincount(owner, xs[sel], fish.size)[have] / cnt[have]
+                split_c[fish[have], 1] = np.bincount(owner, ys[sel], fish.size)[have] / cnt[have]
+            plab = lookup_labels(sub, pts)
+
+        # ---- weights, estimates
+        w = weigh(plab, fish_label)
+        coasting = w.sum(axis=1) <= 0
+        isolated = n_in_blob == 1
+        w = np.where(coasting[:, None], 1.0, w) + 1e-12
+        w = w / w.sum(axis=1, keepdims=True)
+        est = (w[..., None] * self.pos).sum(axis=1)
+        best = w.argmax(axis=1)
+        axis = self.delta[np.arange(n), best]
+        if merged_blobs.size and SPLIT_BLEND > 0:
+            use = ~np.isnan(split_c[:, 0]) & ~coasting
+            est[use] = (1 - SPLIT_BLEND) * est[use] + SPLIT_BLEND * split_c[use]
+        major, minor = self.a.copy(), self.b.copy()
+        if isolated.any():
+            k = assigned[isolated]
+            est[isolated] = bxy[k]
+            axis[isolated] = blobs["angle"].to_numpy(float)[k]
+            major[isolated] = blobs["major"].to_numpy(float)[k]
+            minor[isolated] = blobs["minor"].to_numpy(float)[k]
+            coasting[isolated] = False
+        # head / tail from the motion direction, else the previous head
+        motion = est - self.pos_hist[:, 0]
+        moving = np.hypot(motion[:, 0], motion[:, 1]) > HEAD_MIN_STEP_PX
+        ref = np.where(moving, np.degrees(np.arctan2(motion[:, 1], motion[:, 0])), self.head)
+        head = head_direction(axis, ref)
+
+        # ---- appearance: running mean length / width of isolated, single-sized blobs
+        if isolated.any():
+            k = assigned[isolated]
+            single = barea[k] < 1.5 * self.area_ref
+            idx = np.flatnonzero(isolated)[single]
+            if idx.size:
+                self.n_obs[idx] += 1
+                r = 1.0 / self.n_obs[idx]
+                self.a[idx] += r * (major[idx] - self.a[idx])
+                self.b[idx] += r * (minor[idx] - self.b[idx])
+                self.area_ref += 0.05 * (float(np.median(barea[k[single]])) - self.area_ref)
+
+        # ---- resample; isolated fish restart from their observation
+        idx = systematic_resample(w, rng)
+        self.pos = np.take_along_axis(self.pos, idx[..., None], axis=1)
+        self.delta = np.take_along_axis(self.delta, idx, axis=1)
+        flip = np.abs(wrap180(head - axis)) > 90.0  # particles carry the head direction
+        self.delta = np.where(flip[:, None], wrap180(self.delta + 180.0), self.delta)
+        if isolated.any():
+            self.pos[isolated] = est[isolated, None, :]
+            self.delta[isolated] = head[isolated, None]
+
+        # ---- history
+        self.pos_hist = np.concatenate([est[:, None, :], self.pos_hist[:, :-1]], axis=1)
+        self.ang_hist = np.stack([head, self.ang_hist[:, 0]], axis=1)
+        self.head = head
+        self.coast_count = np.where(coasting, self.coast_count + 1, 0)
+        # a fish coming out of a merge has estimated, not observed, steps: restart its model
+        rejoined = isolated & (self.prev_n_in != 1)
+        self.hist_len = np.where(coasting | rejoined, np.where(coasting, 0, 1), self.hist_len + 1)
+        self.prev_n_in = n_in_blob
+        return {
+            "x": est[:, 0],
+            "y": est[:, 1],
+            "major": major,
+            "minor": minor,
+            "angle": head,
+            "n_in_blob": n_in_blob,
+            "coasting": coasting,
+        }
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+def track(
+    frames: Iterable[np.ndarray],
+    n_fish: int,
+    params: dict,
+    rng: np.random.Generator,
+    background: np.ndarray | None = None,
+    n_frames: int | None = None,
+) -> pd.DataFrame:
+    """Track ``n_fish`` fish through grey frames.
+
+    Parameters
+    ----------
+    frames : iterable of ndarray, each (h, w) uint8
+        Frames in order; frame numbers are their 0-based positions.
+    n_fish : int
+        Number of fish; identities 0..n_fish-1.
+    params : dict
+        ``track2d`` parameters (missing keys take the defaults of config/schema.yaml).
+    rng : numpy.random.Generator
+        Source of every random draw.
+    background : ndarray, shape (h, w), optional
+        Background image. If None, all frames are read into memory and the background is the
+        median of ``background_frames`` evenly spaced frames.
+    n_frames : int, optional
+        Number of frames, for the progress bar only.
+
+    Returns
+    -------
+    DataFrame
+        ``frame, id, x, y, major, minor, angle, n_in_blob, coasting``: positions (px), full
+        axes (px), head direction (deg, (-180, 180]), fish assigned to the same blob (1 =
+        isolated, 0 = coasting) and whether the fish had no observation. Exactly ``n_fish``
+        rows per frame from the first frame where the blobs can hold ``n_fish`` fish.
+
+    Raises
+    ------
+    Zf3dError
+        Bad parameters or frames, or no frame ever shows ``n_fish`` fish.
+    """
+    p = params_with_defaults(params)
+    tracker = ParticleTracker(n_fish, p, rng)
+    pol = p["polarity"]
+    if background is None:
+        frames = list(frames)
+        if not frames:
+            raise Zf3dError("track: no frames")
+        n_frames = len(frames)
+        pick = np.unique(np.linspace(0, n_frames - 1, min(p["background_frames"], n_frames)))
+        sample = np.stack([frames[int(i)] for i in pick])
+        background = estimate_background(sample)
+        if pol == "auto":
+            pol = polarity(sample, background)
+    background = np.asarray(background, dtype=np.float32)
+    cols: dict[str, list] = {c: [] for c in OUTPUT_COLUMNS}
+    seen = 0
+    for t, frame in enumerate(tqdm(frames, total=n_frames, desc="track2d", disable=None)):
+        frame = np.asarray(frame)
+        if frame.ndim != 2:
+            raise Zf3dError(f"frame {t}: expected a grey image (height, width), got {frame.shape}")
+        if pol == "auto":
+            pol = polarity(frame, background)
+            log.info("fish polarity: %s", pol)
+        mask = foreground_mask(frame, background, p["threshold"], pol)
+        labels, blobs = find_blobs(mask, p["min_area_px"])
+        out = tracker.update(labels, blobs)
+        seen += 1
+        if out is None:
+            continue
+        cols["frame"].append(np.full(tracker.n, t))
+        cols["id"].append(np.arange(tracker.n))
+        for c in OUTPUT_COLUMNS[2:]:
+            cols[c].append(np.asarray(out[c]))
+    if not cols["frame"]:
+        raise Zf3dError(
+            f"track: no frame of {seen} showed {n_fish} fish (blobs too few or too small); "
+            "check n_fish, track2d.threshold, track2d.polarity and track2d.min_area_px"
+        )
+    df = pd.DataFrame({c: np.concatenate(v) for c, v in cols.items()})
+    df = df.astype({"frame": np.int64, "id": np.int64, "n_in_blob": np.int64, "coasting": bool})
+    log.info(
+        "tracked %d fish over %d frames (%.1f %% coasting rows)",
+        n_fish,
+        df["frame"].nunique(),
+        100.0 * df["coasting"].mean(),
+    )
+    return df
+
+
+def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
+    """Track a :class:`zf3d.io.video.FrameSource`.
+
+    The background is the median of ``source.sample(background_frames)``, the polarity (if
+    "auto") is decided on the same sample, and ``rng = default_rng(params["seed"])``.
+
+    Returns
+    -------
+    DataFrame
+        As :func:`track`.
+    """
+    p = params_with_defaults(params)
+    sample = source.sample(int(p["background_frames"]))
+    background = estimate_background(sample)
+    if p["polarity"] == "auto":
+        p["polarity"] = polarity(sample, background)
+        log.info("%s: fish polarity %s", source.path, p["polarity"])
+    rng = np.random.default_rng(int(p["seed"]))
+    return track(iter(source), n_fish, p, rng, background=background, n_frames=len(source))
