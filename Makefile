@@ -31,7 +31,7 @@ $(DEMO)/experiment.yaml: | $(STAMP)
 
 demo: $(STAMP) $(DEMO)/experiment.yaml
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/snakemake --cores 2 --config experiments=$(DEMO) results=results
-	$(BIN)/zf3d evaluate results/demo/tracks3d.csv $(DEMO)/gt/tracks3d.csv --threshold 10 --json results/demo/evaluation.json
+	$(BIN)/zf3d evaluate results/demo/tracks3d.csv $(DEMO)/gt/tracks3d.csv --threshold 10
 
 test: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/pytest -q

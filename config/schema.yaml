@@ -53,18 +53,24 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      gate_mm: {type: number, exclusiveMinimum: 0, default: 8.0, description: Largest ray-to-ray distance of a cross-view pair, mm.}
-      continuity_bonus_mm: {type: number, minimum: 0, default: 3.0, description: Cost reduction for a pairing that continues the previous frame's, mm.}
-      link_gate_mm: {type: number, exclusiveMinimum: 0, default: 25.0, description: Largest distance between a 3D track's prediction and a point, mm.}
-      max_gap_frames: {type: integer, minimum: 0, default: 15, description: Longest gap a 3D track bridges by its motion prior.}
+      gate_mm: {type: number, exclusiveMinimum: 0, default: 8.0, description: "Largest ray-to-ray distance of a cross-view pair that starts a track, mm."}
+      link_gate_px: {type: number, exclusiveMinimum: 0, default: 30.0, description: "Largest distance between a track's projected prediction and a candidate, px."}
+      continuity_bonus_px: {type: number, minimum: 0, default: 3.0, description: "Cost reduction for the candidate that continues a track's 2D identity, px."}
+      reproj_gate_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "Largest reprojection error of a pairing that starts a track, px."}
+      innovation_gate: {type: number, exclusiveMinimum: 0, default: 16.0, description: Largest squared Mahalanobis distance between a measurement and the track's prediction.}
+      single_view: {type: boolean, default: false, description: "Let one view alone update a track when the views disagree (ray measurement)."}
+      max_speed_mm_s: {type: number, exclusiveMinimum: 0, default: 200.0, description: "Velocity prior of a new track, mm/s."}
+      max_gap_frames: {type: integer, minimum: 0, default: 15, description: Frames without a measurement after which a track is lost and may restart elsewhere.}
+      sigma_isolated_px: {type: number, exclusiveMinimum: 0, default: 0.7, description: "2D position uncertainty of a fish alone in its blob, px."}
+      sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 8.0, description: "2D position uncertainty of a fish sharing a blob, px."}
       smoother:
         type: object
         default: {}
         additionalProperties: false
         properties:
           enabled: {type: boolean, default: true}
-          measurement_sigma_mm: {type: number, exclusiveMinimum: 0, default: 1.0}
-          accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: White-noise acceleration, mm/s^2.}
+          measurement_sigma_mm: {type: number, exclusiveMinimum: 0, default: 1.0, description: "Used where a point has no covariance, mm."}
+          accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: "White-noise acceleration, mm/s^2."}
           robust: {enum: [huber, cauchy, none], default: huber}
           robust_k: {type: number, exclusiveMinimum: 0, default: 1.345}
   export:
@@ -78,5 +84,5 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      threshold_mm: {type: number, exclusiveMinimum: 0, default: 10.0, description: 3D matching distance, mm.}
-      threshold_px: {type: number, exclusiveMinimum: 0, default: 5.0, description: 2D matching distance, px.}
+      threshold_mm: {type: number, exclusiveMinimum: 0, default: 10.0, description: "3D matching distance, mm."}
+      threshold_px: {type: number, exclusiveMinimum: 0, default: 5.0, description: "2D matching distance, px."}

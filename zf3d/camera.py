@@ -178,22 +178,51 @@ def closest_point_to_rays(origins: np.ndarray, directions: np.ndarray) -> np.nda
         The point minimising the summed squared distance to its rays, mm; NaN where
         fewer than two rays are valid.
     """
+    return triangulate_rays(origins, directions)[0]
+
+
+def triangulate_rays(
+    origins: np.ndarray, directions: np.ndarray, sigma: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares point closest to rays, with its covariance.
+
+    Parameters
+    ----------
+    origins, directions : ndarray, shape (n_rays, n_points, 3)
+        Ray origins (mm) and unit directions. NaN rays are ignored.
+    sigma : ndarray, shape (n_rays, n_points), optional
+        Standard deviation of the point's distance from each ray, mm (isotropic across the
+        ray). Default 1 for every ray.
+
+    Returns
+    -------
+    points : ndarray, shape (n_points, 3)
+        mm; NaN where fewer than two rays are valid.
+    cov : ndarray, shape (n_points, 3, 3)
+        Covariance of each point, mm^2 (``(sum_i (I - d_i d_i^T) / sigma_i^2)^-1``).
+    """
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(directions, dtype=np.float64)
     valid = np.isfinite(o).all(-1) & np.isfinite(d).all(-1)
+    w = np.ones(valid.shape) if sigma is None else 1.0 / np.asarray(sigma, float) ** 2
+    valid &= np.isfinite(w)
+    w = np.where(valid, w, 0.0)
     o = np.where(valid[..., None], o, 0.0)
     d = np.where(valid[..., None], d, 0.0)
-    # Sum over rays of (I - d d^T); A x = sum (I - d d^T) o.
-    eye = np.eye(3)
-    proj = eye[None, None] - d[..., :, None] * d[..., None, :]
-    proj = proj * valid[..., None, None]
+    # Sum over rays of w (I - d d^T); A x = sum w (I - d d^T) o.
+    proj = np.eye(3)[None, None] - d[..., :, None] * d[..., None, :]
+    proj = proj * w[..., None, None]
     A = proj.sum(axis=0)
     b = np.einsum("rnij,rnj->ni", proj, o)
-    out = np.full((o.shape[1], 3), np.nan)
+    n = o.shape[1]
+    out = np.full((n, 3), np.nan)
+    cov = np.full((n, 3, 3), np.nan)
     ok = valid.sum(axis=0) >= 2
+    ok[ok] = np.abs(np.linalg.det(A[ok])) > 1e-12 * np.maximum(w.sum(axis=0)[ok], 1e-300) ** 3
     if ok.any():
         out[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
-    return out
+        cov[ok] = np.linalg.inv(A[ok])
+    return out, cov
 
 
 def ray_distance(o1, d1, o2, d2) -> np.ndarray:

@@ -122,7 +122,12 @@ def cmd_calibrate(a) -> None:
     write_calibration(result.group, out / "calibration.yaml", extra=result.extra)
     calibrate.qc_figure(result, out / "calibration_qc.png")
     for name, info in result.extra.get("cameras", {}).items():
-        log.info("camera %s: RMS %.3f px over %s images", name, info.get("rms_px", np.nan), info.get("n_images"))
+        log.info(
+            "camera %s: RMS %.3f px over %s images",
+            name,
+            info.get("rms_px", np.nan),
+            info.get("n_images"),
+        )
     if "stereo" in result.extra:
         log.info("stereo RMS %.3f px", result.extra["stereo"].get("rms_px", np.nan))
     log.info("wrote %s", out / "calibration.yaml")
@@ -156,8 +161,8 @@ def cmd_track2d(a) -> None:
     path = exp.video(a.view)
     if path is None:
         raise Zf3dError(
-            f"{exp.root / 'videos'}: view {a.view!r} has only external detections "
-            f"({exp.detections(a.view)}); tracking them is not implemented yet, add videos/{a.view}.mp4"
+            f"{exp.detections(a.view)}: tracking external detections is not supported yet "
+            f"(view {a.view!r}); add the video as videos/{a.view}.mp4"
         )
     _check_frame_counts(exp)
     src = FrameSource(path)
@@ -167,7 +172,12 @@ def cmd_track2d(a) -> None:
     out = Path(a.out) / "tracks2d" / f"{a.view}.csv"
     write_table(tracks, out)
     log.info(
-        "%s: %d frames, %d fish, %.1f frames/s -> %s", a.view, src.n_frames, exp.fish, src.n_frames / dt, out
+        "%s: %d frames, %d fish, %.1f frames/s -> %s",
+        a.view,
+        src.n_frames,
+        exp.fish,
+        src.n_frames / dt,
+        out,
     )
 
 
@@ -246,7 +256,9 @@ def cmd_export(a) -> None:
         dims, unit = ["x", "y"], "px"
         summary = parts[0] if len(parts) == 1 else __import__("pandas").concat(parts)
     write_table(summary, out / "summary.csv")
-    trajectory_figure(tracks, out / "trajectories.png", dims, unit, dpi=int(p.get("figure_dpi", 110)))
+    trajectory_figure(
+        tracks, out / "trajectories.png", dims, unit, dpi=int(p.get("figure_dpi", 110))
+    )
     cov = summary["coverage"].mean() if len(summary) else 0.0
     log.info(
         "summary %s: %d fish expected, %d ids, %d frames, mean coverage %.1f %%",
@@ -290,13 +302,17 @@ def cmd_evaluate_experiment(a) -> None:
         res = read_table(out / "tracks3d.csv", ["frame", "id", "x", "y", "z"])
         gt = read_table(exp.gt_dir / "tracks3d.csv", ["frame", "id", "x", "y", "z"])
         report["3d"] = evaluate(res, gt, float(p.get("threshold_mm", 10.0)))
-        log.info("3D (threshold %.1f mm):\n%s", report["3d"]["threshold"], format_table(report["3d"]))
+        log.info(
+            "3D (threshold %.1f mm):\n%s", report["3d"]["threshold"], format_table(report["3d"])
+        )
     else:
         for v in exp.views:
             res = read_table(out / "tracks2d" / f"{v}.csv", ["frame", "id", "x", "y"])
             gt = read_table(exp.gt_dir / "tracks2d" / f"{v}.csv", ["frame", "id", "x", "y"])
             report[v] = evaluate(res, gt, float(p.get("threshold_px", 5.0)))
-            log.info("%s (threshold %.1f px):\n%s", v, report[v]["threshold"], format_table(report[v]))
+            log.info(
+                "%s (threshold %.1f px):\n%s", v, report[v]["threshold"], format_table(report[v])
+            )
     _write_json(report, out / "evaluation.json")
 
 
@@ -350,7 +366,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=func)
         return p
 
-    p = stage("synth", cmd_synth, "write a synthetic experiment (videos, board images, truth)", exp=False, out=False)
+    p = stage(
+        "synth",
+        cmd_synth,
+        "write a synthetic experiment (videos, board images, truth)",
+        exp=False,
+        out=False,
+    )
     p.add_argument("out", help="experiment directory to create")
     p.add_argument("--fish", type=int, default=5)
     p.add_argument("--frames", type=int, default=600)
@@ -361,32 +383,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
 
     for name, func, help_ in [
-        ("calibrate", cmd_calibrate, "calibrate the cameras from board images -> OUT/calibration.yaml"),
+        (
+            "calibrate",
+            cmd_calibrate,
+            "calibrate the cameras from board images -> OUT/calibration.yaml",
+        ),
         ("export", cmd_export, "summary table and trajectory figure -> OUT/summary.csv"),
-        ("evaluate-experiment", cmd_evaluate_experiment, "score OUT's tracks against EXP/gt -> OUT/evaluation.json"),
+        (
+            "evaluate-experiment",
+            cmd_evaluate_experiment,
+            "score OUT's tracks against EXP/gt -> OUT/evaluation.json",
+        ),
     ]:
         p = stage(name, func, help_)
         p.add_argument("--params", help="the stage's config section, as JSON or a YAML file")
 
-    p = stage("track2d", cmd_track2d, "track one view with the particle filter -> OUT/tracks2d/VIEW.csv")
+    p = stage(
+        "track2d", cmd_track2d, "track one view with the particle filter -> OUT/tracks2d/VIEW.csv"
+    )
     p.add_argument("--view", required=True)
     p.add_argument("--params", help="the track2d config section, as JSON or a YAML file")
 
-    p = stage("fuse3d", cmd_fuse3d, "associate views, triangulate, link, smooth -> OUT/tracks3d.csv")
+    p = stage(
+        "fuse3d", cmd_fuse3d, "associate views, triangulate, link, smooth -> OUT/tracks3d.csv"
+    )
     p.add_argument("--params", help="the fuse3d config section, as JSON or a YAML file")
     p.add_argument("--calibration", help="calibration.yaml (default OUT/calibration.yaml)")
     p.add_argument("--tracks2d", help="folder of VIEW.csv 2D tracks (default OUT/tracks2d)")
 
-    p = stage("evaluate", cmd_evaluate, "CLEAR-MOT and identity metrics of RESULT against GT", exp=False, out=False)
+    p = stage(
+        "evaluate",
+        cmd_evaluate,
+        "CLEAR-MOT and identity metrics of RESULT against GT",
+        exp=False,
+        out=False,
+    )
     p.add_argument("result")
     p.add_argument("gt")
-    p.add_argument("--threshold", type=float, required=True, help="match distance (mm in 3D, px in 2D)")
+    p.add_argument(
+        "--threshold", type=float, required=True, help="match distance (mm in 3D, px in 2D)"
+    )
     p.add_argument("--json", help="also write the metrics to this JSON file")
-    p.add_argument("--frames", choices=["all", "gt"], default="all", help="score all frames or only the truth's")
+    p.add_argument(
+        "--frames",
+        choices=["all", "gt"],
+        default="all",
+        help="score all frames or only the truth's",
+    )
 
     p = stage("run", cmd_run, "every stage for one experiment, through Snakemake")
     p.add_argument("--cores", type=int, default=2)
-    p.add_argument("--configfile", help="workflow config (default: the repository's config/config.yaml)")
+    p.add_argument(
+        "--configfile", help="workflow config (default: the repository's config/config.yaml)"
+    )
     return ap
 
 

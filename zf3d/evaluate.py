@@ -78,9 +78,7 @@ def accumulate(
     return acc
 
 
-def evaluate(
-    result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: str = "all"
-) -> dict:
+def evaluate(result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: str = "all") -> dict:
     """Compute MOTA, MOTP, IDF1, ID switches, MT, ML, FP, FN and more.
 
     Returns

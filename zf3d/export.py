@@ -57,7 +57,9 @@ def summarize(tracks: pd.DataFrame, n_frames: int, fps: float, dims: list[str]) 
     return pd.DataFrame(rows)
 
 
-def trajectory_figure(tracks: pd.DataFrame, path: str | Path, dims: list[str], unit: str, dpi: int = 110) -> None:
+def trajectory_figure(
+    tracks: pd.DataFrame, path: str | Path, dims: list[str], unit: str, dpi: int = 110
+) -> None:
     """Trajectories per id: x-y (and x-z, y-z for 3D) projections, one colour per fish."""
     import matplotlib
 

@@ -1,19 +1,19 @@
 """Fuse the 2D tracks of several views into 3D tracks.
 
-Three steps, each a pure function on tables and arrays:
+The 2D tracker gives, per view and frame, one candidate per fish (fish sharing a blob
+keep separate particle-filter estimates). Identities live in 3D:
 
-1. :func:`associate` pairs, per frame, the tracked fish of the first view with those of
-   each other view: cost = distance between their back-projected rays (mm), gated, with a
-   bonus for a pairing that continues the previous frame's; unmatched candidates allowed.
-   A fish merged with another in one view has its own particle-filter estimate there, so
-   each member of a merged blob pairs with a different fish of the other view.
-2. :func:`triangulate_pairs` gives a 3D point per pairing with its reprojection error.
-3. :func:`link` is the joint linker on 3D tracks: exactly ``n_fish`` identities; per frame
-   the assignment of tracks to points minimises the distance to each track's
-   constant-velocity prediction plus a penalty for changing 2D identity in a view
-   (``scipy.optimize.linear_sum_assignment``: the best of all ``m!`` hypotheses).
-
-:func:`fuse` runs them and smooths every track with :func:`zf3d.smooth.smooth_track`.
+1. :func:`associate` pairs the candidates of the first view with those of each other view
+   by the distance between their back-projected rays (mm, gated), by linear assignment.
+   It starts 3D tracks and re-acquires lost ones.
+2. :func:`link3d` is the joint linker on 3D tracks, frame by frame: each of the
+   ``n_fish`` tracks predicts its position (constant velocity), the prediction is
+   projected into every view, and tracks are assigned to each view's candidates by
+   ``scipy.optimize.linear_sum_assignment`` on the pixel distance (the best of all ``m!``
+   identity hypotheses), with a bonus for the candidate that continues the track's 2D
+   identity. A track's candidates are then triangulated by :func:`weighted_points`.
+   A pairing that does not reproject consistently is rejected and the track coasts.
+3. :func:`fuse` smooths every track with :func:`zf3d.smooth.smooth_track`.
 """
 
 from __future__ import annotations
@@ -25,17 +25,22 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
-from zf3d.camera import CameraGroup, closest_point_to_rays, ray_distance
+from zf3d.camera import CameraGroup, closest_point_to_rays, ray_distance, triangulate_rays
 from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
 DEFAULTS = {
     "gate_mm": 8.0,
-    "continuity_bonus_mm": 3.0,
-    "link_gate_mm": 25.0,
+    "link_gate_px": 30.0,
+    "continuity_bonus_px": 3.0,
+    "reproj_gate_px": 12.0,
     "max_gap_frames": 15,
-    "id_change_penalty_mm": 2.0,
+    "innovation_gate": 16.0,
+    "single_view": False,
+    "max_speed_mm_s": 200.0,
+    "sigma_isolated_px": 0.7,
+    "sigma_merged_px": 8.0,
     "smoother": {
         "enabled": True,
         "measurement_sigma_mm": 1.0,
@@ -45,6 +50,15 @@ DEFAULTS = {
     },
 }
 _BIG = 1e6
+SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
+COV_ENTRIES = {
+    "cov_xx": (0, 0),
+    "cov_xy": (0, 1),
+    "cov_xz": (0, 2),
+    "cov_yy": (1, 1),
+    "cov_yz": (1, 2),
+    "cov_zz": (2, 2),
+}
 
 
 def with_defaults(params: dict | None) -> dict:
@@ -54,171 +68,327 @@ def with_defaults(params: dict | None) -> dict:
     return p
 
 
-def _frame_arrays(tracks: pd.DataFrame, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame candidates of one view as dense arrays.
+class _View:
+    """One view's candidates as dense arrays over frames.
 
-    Returns
-    -------
+    Attributes
+    ----------
     xy : ndarray, shape (n_frames, n_ids, 2)
-        px, NaN where an id has no row.
+        px, NaN where an id has no row in a frame.
+    merged : ndarray, shape (n_frames, n_ids), bool
+        The candidate shares its blob with another fish (``n_in_blob > 1``).
     ids : ndarray, shape (n_ids,)
         The 2D ids, in column order.
     """
-    ids = np.sort(tracks["id"].unique())
-    col = {i: c for c, i in enumerate(ids)}
-    fpos = {f: r for r, f in enumerate(frames)}
-    xy = np.full((len(frames), len(ids), 2), np.nan)
-    rows = tracks[tracks["frame"].isin(fpos)]
-    r = rows["frame"].map(fpos).to_numpy()
-    c = rows["id"].map(col).to_numpy()
-    xy[r, c] = rows[["x", "y"]].to_numpy(float)
-    return xy, ids
+
+    def __init__(self, tracks: pd.DataFrame, frames: np.ndarray) -> None:
+        self.ids = np.sort(tracks["id"].unique())
+        col = {i: c for c, i in enumerate(self.ids)}
+        fpos = {f: r for r, f in enumerate(frames)}
+        self.xy = np.full((len(frames), len(self.ids), 2), np.nan)
+        self.merged = np.zeros((len(frames), len(self.ids)), bool)
+        rows = tracks[tracks["frame"].isin(fpos)]
+        r = rows["frame"].map(fpos).to_numpy()
+        c = rows["id"].map(col).to_numpy()
+        self.xy[r, c] = rows[["x", "y"]].to_numpy(float)
+        if "n_in_blob" in rows.columns:
+            self.merged[r, c] = rows["n_in_blob"].to_numpy() > 1
 
 
-def associate(
-    group: CameraGroup, tracks: dict[str, pd.DataFrame], params: dict | None = None
-) -> pd.DataFrame:
-    """Cross-view association of 2D tracks, frame by frame.
+def weighted_points(
+    group: CameraGroup, pix: np.ndarray, merged: np.ndarray, params: dict
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate, weighting each view by how well it locates the fish.
+
+    A fish alone in its blob is located to about ``sigma_isolated_px``, one sharing a blob
+    only to ``sigma_merged_px``; each ray's weight is the inverse square of that uncertainty
+    at the point's depth (mm), so a fish merged in one view but isolated in another is
+    placed by the view that sees it clearly.
 
     Parameters
     ----------
     group : CameraGroup
-        Cameras, in view order; the first view is the reference.
-    tracks : dict of str to DataFrame
-        Per view, the 2D tracks (``frame, id, x, y``, px).
+    pix : ndarray, shape (n_cams, n, 2)
+        px, NaN where a view has no candidate.
+    merged : ndarray, shape (n_cams, n), bool
     params : dict
-        ``gate_mm`` and ``continuity_bonus_mm`` (see the config schema).
+        ``sigma_isolated_px``, ``sigma_merged_px``.
 
     Returns
     -------
-    DataFrame
-        One row per matched pairing: ``frame``, ``id_<view>`` for every view (-1 where a
-        view has no partner) and ``ray_mm`` (the summed ray distance to the reference).
+    points : ndarray, shape (n, 3)
+        mm (NaN with fewer than two views).
+    cov : ndarray, shape (n, 3, 3)
+        mm^2.
+    reproj : ndarray, shape (n_cams, n)
+        Reprojection error per view, px.
     """
-    p = with_defaults(params)
-    views = group.names
-    ref = views[0]
-    frames = np.unique(np.concatenate([tracks[v]["frame"].to_numpy() for v in views]))
-    dense = {v: _frame_arrays(tracks[v], frames) for v in views}
-    # Rays of every candidate, computed once per view: (n_frames, n_ids, 3).
-    rays = {}
-    for v in views:
-        xy, _ = dense[v]
-        o, d = group[v].rays(xy.reshape(-1, 2))
-        rays[v] = (o.reshape(xy.shape[0], xy.shape[1], 3), d.reshape(xy.shape[0], xy.shape[1], 3))
-    rows = []
-    prev: dict[str, dict[int, int]] = {v: {} for v in views[1:]}
-    for fi, f in enumerate(tqdm(frames, desc="associate", unit="frame", leave=False)):
-        o_r, d_r = rays[ref][0][fi], rays[ref][1][fi]
-        ref_ids = dense[ref][1]
-        partner = {v: np.full(len(ref_ids), -1) for v in views[1:]}
-        cost_sum = np.zeros(len(ref_ids))
-        for v in views[1:]:
-            o_v, d_v = rays[v][0][fi], rays[v][1][fi]
-            ids_v = dense[v][1]
-            dist = ray_distance(o_r[:, None], d_r[:, None], o_v[None], d_v[None])
-            cost = np.where(np.isfinite(dist), dist, _BIG)
-            for a, b in prev[v].items():
-                ia, ib = np.searchsorted(ref_ids, a), np.searchsorted(ids_v, b)
-                if ia < len(ref_ids) and ib < len(ids_v) and cost[ia, ib] < p["gate_mm"]:
-                    cost[ia, ib] -= p["continuity_bonus_mm"]
-            cost = np.where(dist <= p["gate_mm"], cost, _BIG)
-            r, c = linear_sum_assignment(cost)
-            keep = cost[r, c] < _BIG
-            partner[v][r[keep]] = ids_v[c[keep]]
-            cost_sum[r[keep]] += dist[r[keep], c[keep]]
-            prev[v] = {int(ref_ids[a]): int(ids_v[b]) for a, b in zip(r[keep], c[keep], strict=True)}
-        matched = np.zeros(len(ref_ids), bool)
-        for v in views[1:]:
-            matched |= partner[v] >= 0
-        for k in np.flatnonzero(matched):
-            row = {"frame": int(f), f"id_{ref}": int(ref_ids[k]), "ray_mm": float(cost_sum[k])}
-            for v in views[1:]:
-                row[f"id_{v}"] = int(partner[v][k])
-            rows.append(row)
-    cols = ["frame", *[f"id_{v}" for v in views], "ray_mm"]
-    return pd.DataFrame(rows, columns=cols)
-
-
-def triangulate_pairs(
-    group: CameraGroup, tracks: dict[str, pd.DataFrame], pairs: pd.DataFrame
-) -> pd.DataFrame:
-    """3D point of every pairing (least squares over the rays of the views that see it).
-
-    Returns ``pairs`` with ``x, y, z`` (mm), ``n_views`` and ``reproj_px`` (mean
-    reprojection error over those views).
-    """
-    views = group.names
-    n = len(pairs)
-    pix = np.full((len(views), n, 2), np.nan)
-    for vi, v in enumerate(views):
-        t = tracks[v].set_index(["frame", "id"])[["x", "y"]]
-        key = pd.MultiIndex.from_arrays([pairs["frame"], pairs[f"id_{v}"]])
-        pix[vi] = t.reindex(key).to_numpy(float)
+    sig_px = np.where(merged, params["sigma_merged_px"], params["sigma_isolated_px"])
     o, d = group.rays(pix)
-    pts = closest_point_to_rays(o, d)
-    err = group.reprojection_error(pts, pix)
-    out = pairs.copy()
-    out[["x", "y", "z"]] = pts
-    out["n_views"] = np.isfinite(pix).all(-1).sum(axis=0)
-    out["reproj_px"] = np.nanmean(np.where(np.isfinite(err), err, np.nan), axis=0)
-    return out
+    first = closest_point_to_rays(o, d)
+    depth = np.einsum("rni,rni->rn", first[None] - o, d)
+    focal = np.array([c.K[0, 0] for c in group.cameras])[:, None]
+    pts, cov = triangulate_rays(o, d, sig_px * np.maximum(depth, 1.0) / focal)
+    return pts, cov, group.reprojection_error(pts, pix)
 
 
-def link(points: pd.DataFrame, n_fish: int, views: list[str], params: dict | None = None) -> pd.DataFrame:
-    """Joint linker: give each 3D point one of ``n_fish`` identities, frame by frame.
+def associate(group: CameraGroup, xy: list[np.ndarray], gate_mm: float) -> np.ndarray:
+    """Pair one frame's candidates across views by back-projected ray distance.
 
     Parameters
     ----------
-    points : DataFrame
-        Output of :func:`triangulate_pairs`.
+    group : CameraGroup
+        Cameras in view order; the first view is the reference.
+    xy : list of ndarray, each (n_cand_v, 2)
+        Candidates per view, px (NaN rows are ignored).
+    gate_mm : float
+        Largest ray-to-ray distance of a pair, mm.
+
+    Returns
+    -------
+    ndarray, shape (n_pairs, n_cams), int
+        Candidate index per view for every reference candidate that found a partner in
+        at least one other view (-1 where a view has none).
+    """
+    o_r, d_r = group.cameras[0].rays(np.reshape(xy[0], (-1, 2)))
+    pairs = np.full((len(xy[0]), len(group)), -1)
+    pairs[:, 0] = np.arange(len(xy[0]))
+    for v in range(1, len(group)):
+        if not len(xy[v]) or not len(xy[0]):
+            continue
+        o_v, d_v = group.cameras[v].rays(xy[v])
+        dist = ray_distance(o_r[:, None], d_r[:, None], o_v[None], d_v[None])
+        cost = np.where(np.isfinite(dist) & (dist <= gate_mm), dist, _BIG)
+        r, c = linear_sum_assignment(cost)
+        keep = cost[r, c] < _BIG
+        pairs[r[keep], v] = c[keep]
+    return pairs[(pairs[:, 1:] >= 0).any(axis=1)]
+
+
+def _ray_measurement(
+    cam, px: np.ndarray, merged: bool, pred: np.ndarray, p: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """A single view's observation as a 3D Gaussian: its ray, linearised at ``pred``.
+
+    The point is the ray's closest point to the prediction; the covariance is tight across
+    the ray (the 2D uncertainty at that depth) and uninformative along it.
+    """
+    o, d = cam.rays(px[None])
+    o, d = o[0], d[0]
+    depth = max(float((pred - o) @ d), 1.0)
+    sig = (p["sigma_merged_px"] if merged else p["sigma_isolated_px"]) * depth / cam.K[0, 0]
+    dd = np.outer(d, d)
+    return o + depth * d, sig**2 * (np.eye(3) - dd) + SINGLE_VIEW_ALONG_MM**2 * dd
+
+
+class _Kalman:
+    """Constant-velocity Kalman filters of all 3D tracks (state: position mm, velocity mm/frame).
+
+    White-noise acceleration of spectral density ``q`` (mm^2/frame^3), the same motion model
+    as the smoother's.
+    """
+
+    def __init__(self, n: int, q: float) -> None:
+        self.x = np.full((n, 6), np.nan)
+        self.P = np.tile(np.eye(6) * 1e6, (n, 1, 1))
+        I3, dt = np.eye(3), 1.0
+        self.F = np.block([[I3, dt * I3], [np.zeros((3, 3)), I3]])
+        self.Q = q * np.block([[dt**3 / 3 * I3, dt**2 / 2 * I3], [dt**2 / 2 * I3, dt * I3]])
+
+    def predict(self, idx: np.ndarray) -> None:
+        self.x[idx] = self.x[idx] @ self.F.T
+        self.P[idx] = self.F @ self.P[idx] @ self.F.T + self.Q
+
+    def innovation(self, k: int, z: np.ndarray, R: np.ndarray) -> float:
+        """Squared Mahalanobis distance of measurement ``z`` (3,) with covariance ``R``."""
+        y = z - self.x[k, :3]
+        S = self.P[k, :3, :3] + R
+        return float(y @ np.linalg.solve(S, y))
+
+    def update(self, k: int, z: np.ndarray, R: np.ndarray) -> None:
+        S = self.P[k, :3, :3] + R
+        K = np.linalg.solve(S, self.P[k, :3, :]).T  # (6, 3)
+        self.x[k] = self.x[k] + K @ (z - self.x[k, :3])
+        self.P[k] = self.P[k] - K @ self.P[k, :3, :]
+
+    def start(self, k: int, z: np.ndarray, R: np.ndarray, vel_sigma: float) -> None:
+        self.x[k] = np.r_[z, 0.0, 0.0, 0.0]
+        self.P[k] = np.block([[R, np.zeros((3, 3))], [np.zeros((3, 3)), np.eye(3) * vel_sigma**2]])
+
+
+def _candidates(views: list[_View], fi: int, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (n_cams, n, 2) and merged flags (n_cams, n) of candidate columns (n, n_cams)."""
+    V, n = len(views), len(cand)
+    pix = np.full((V, n, 2), np.nan)
+    mer = np.zeros((V, n), bool)
+    for v, vw in enumerate(views):
+        has = cand[:, v] >= 0
+        pix[v, has] = vw.xy[fi, cand[has, v]]
+        mer[v, has] = vw.merged[fi, cand[has, v]]
+    return pix, mer
+
+
+def link3d(
+    group: CameraGroup,
+    tracks: dict[str, pd.DataFrame],
+    n_fish: int,
+    fps: float,
+    params: dict | None = None,
+) -> pd.DataFrame:
+    """Joint linker on 3D tracks: exactly ``n_fish`` identities through all frames.
+
+    Every track has a constant-velocity Kalman filter. Per frame, its prediction is
+    projected into each view and the tracks are assigned to the view's candidates by
+    linear assignment on the pixel distance (the best of all ``m!`` identity hypotheses),
+    with a bonus for the candidate that continues the track's 2D identity in that view.
+    The assigned candidates are triangulated (:func:`weighted_points`) and the point is
+    accepted when it agrees with the prediction (innovation below ``innovation_gate``);
+    otherwise the single view that agrees best gives a ray measurement, so one view that
+    lost or swapped a fish does not stop the track. Tracks without a measurement for
+    ``max_gap_frames`` are lost and re-start from the pairings of the candidates left over
+    (:func:`associate`).
+
+    Parameters
+    ----------
+    group : CameraGroup
+        Cameras in view order.
+    tracks : dict of str to DataFrame
+        2D tracks per view (``frame, id, x, y`` px, optionally ``n_in_blob``).
     n_fish : int
-        Number of identities (never exceeded).
-    views : list of str
-        View names (for the ``id_<view>`` columns).
+        Number of 3D identities (never exceeded).
+    fps : float
+        Frame rate, 1/s (scales the motion model).
     params : dict
-        ``link_gate_mm``, ``max_gap_frames``, ``id_change_penalty_mm``.
+        The ``fuse3d`` section (see :data:`DEFAULTS`).
 
     Returns
     -------
     DataFrame
-        ``points`` with an ``id`` column (0..n_fish-1); unlinked points are dropped.
+        The accepted measurement per frame and 3D id: ``frame, id, x, y, z`` (mm),
+        ``cov_xx ... cov_zz`` (mm^2), ``n_views`` (1 = a ray measurement), ``reproj_px``
+        (mean over the views used), ``id_<view>`` (2D id used in each view, -1 if none).
     """
     p = with_defaults(params)
-    idcols = [f"id_{v}" for v in views]
-    last_pos = np.full((n_fish, 3), np.nan)
-    last_vel = np.zeros((n_fish, 3))
-    last_frame = np.full(n_fish, -(10**9))
-    last_ids = np.full((n_fish, len(views)), -2)
-    assigned = np.full(len(points), -1)
-    by_frame = points.groupby("frame").indices
-    for f in tqdm(sorted(by_frame), desc="link", unit="frame", leave=False):
-        rows = by_frame[f]
-        P = points[["x", "y", "z"]].to_numpy(float)[rows]
-        I = points[idcols].to_numpy()[rows]
-        gap = f - last_frame
-        active = gap <= p["max_gap_frames"] + 1
-        pred = last_pos + last_vel * gap[:, None]
-        dist = np.linalg.norm(pred[:, None] - P[None], axis=-1)
-        dist = np.where(np.isfinite(dist), dist, _BIG)
-        changed = (last_ids[:, None, :] != I[None]) & (last_ids[:, None, :] >= 0) & (I[None] >= 0)
-        cost = dist + p["id_change_penalty_mm"] * changed.sum(-1)
-        # A track lost for longer than max_gap (or never started) may take any point:
-        # its cost is a constant just under the gate, so active tracks take theirs first.
-        cost = np.where(active[:, None], np.where(dist <= p["link_gate_mm"], cost, _BIG), p["link_gate_mm"])
-        r, c = linear_sum_assignment(cost)
-        keep = cost[r, c] < _BIG
-        for t, k in zip(r[keep], c[keep], strict=True):
-            if np.isfinite(last_pos[t]).all() and gap[t] <= p["max_gap_frames"] + 1:
-                last_vel[t] = (P[k] - last_pos[t]) / gap[t]
-            else:
-                last_vel[t] = 0.0
-            last_pos[t] = P[k]
-            last_frame[t] = f
-            last_ids[t] = I[k]
-            assigned[rows[k]] = t
-    out = points.assign(id=assigned)
-    return out[out["id"] >= 0].reset_index(drop=True)
+    names = group.names
+    V = len(names)
+    frames = np.unique(np.concatenate([tracks[v]["frame"].to_numpy() for v in names]))
+    views = [_View(tracks[v], frames) for v in names]
+    # Motion model per frame: acceleration std in mm/frame^2, q = sigma^2 * dt (dt = 1).
+    kf = _Kalman(n_fish, (p["smoother"]["accel_sigma_mm_s2"] / fps**2) ** 2)
+    vel_sigma = p["max_speed_mm_s"] / fps
+    last = np.full(n_fish, -(10**9))
+    last_cand = np.full((n_fish, V), -1)
+    rows: dict[str, list] = {k: [] for k in ("frame", "id", "z", "R", "reproj", "cand")}
+
+    def store(f, k, z, R, reproj, cand):
+        for key, val in zip(rows, (f, k, z, R, reproj, cand), strict=True):
+            rows[key].append(val)
+
+    for fi, f in enumerate(tqdm(frames, desc="link3d", unit="frame", leave=False)):
+        active = np.flatnonzero((fi - last) <= p["max_gap_frames"])
+        used = [np.zeros(vw.xy.shape[1], bool) for vw in views]
+        if active.size:
+            kf.predict(active)
+            pred = kf.x[active, :3]
+            assign = np.full((active.size, V), -1)
+            for v, vw in enumerate(views):
+                cand = vw.xy[fi]
+                ok = np.isfinite(cand).all(axis=1)
+                if not ok.any():
+                    continue
+                d = np.linalg.norm(group.cameras[v].project(pred)[:, None] - cand[None], axis=-1)
+                same = last_cand[active, v][:, None] == np.arange(len(cand))[None]
+                cost = d - p["continuity_bonus_px"] * same
+                cost = np.where(np.isfinite(d) & (d <= p["link_gate_px"]), cost, _BIG)
+                r, c = linear_sum_assignment(cost)
+                keep = cost[r, c] < _BIG
+                assign[r[keep], v] = c[keep]
+            pix, mer = _candidates(views, fi, assign)
+            pts, cov, rep = weighted_points(group, pix, mer, p)
+            for a, k in enumerate(active):
+                best = None
+                if np.isfinite(pts[a]).all():
+                    g2 = kf.innovation(k, pts[a], cov[a])
+                    if g2 <= p["innovation_gate"]:
+                        best = (pts[a], cov[a], float(np.nanmean(rep[:, a])), assign[a])
+                if best is None and p["single_view"]:  # the views disagree: try each alone
+                    tries = []
+                    for v in np.flatnonzero(assign[a] >= 0):
+                        z, R = _ray_measurement(
+                            group.cameras[v], pix[v, a], mer[v, a], kf.x[k, :3], p
+                        )
+                        g2 = kf.innovation(k, z, R)
+                        if g2 <= p["innovation_gate"]:
+                            one = np.full(V, -1)
+                            one[v] = assign[a, v]
+                            tries.append((g2, (z, R, 0.0, one)))
+                    if tries:
+                        best = min(tries, key=lambda t: t[0])[1]
+                if best is None:
+                    continue
+                z, R, reproj, cand = best
+                kf.update(k, z, R)
+                last[k], last_cand[k] = fi, cand
+                for v in np.flatnonzero(cand >= 0):
+                    used[v][cand[v]] = True
+                store(int(f), int(k), z, R, reproj, cand)
+        # Lost (or not yet started) tracks take the pairings of the candidates left over.
+        lost = np.setdiff1d(np.arange(n_fish), active)
+        if lost.size:
+            free = [
+                np.flatnonzero(~used[v] & np.isfinite(vw.xy[fi]).all(axis=1))
+                for v, vw in enumerate(views)
+            ]
+            pairs = associate(
+                group, [vw.xy[fi, free[v]] for v, vw in enumerate(views)], p["gate_mm"]
+            )
+            if len(pairs):
+                cand = np.stack(
+                    [
+                        np.where(pairs[:, v] >= 0, free[v][np.maximum(pairs[:, v], 0)], -1)
+                        for v in range(V)
+                    ],
+                    axis=1,
+                )
+                pix, mer = _candidates(views, fi, cand)
+                pts, cov, rep = weighted_points(group, pix, mer, p)
+                good = np.flatnonzero(
+                    np.isfinite(pts).all(axis=1)
+                    & (np.nan_to_num(rep, nan=0.0) <= p["reproj_gate_px"]).all(axis=0)
+                )
+                if good.size:
+                    # Lost tracks take the nearest new points (never-started ones: any).
+                    lastpos = kf.x[lost, :3]
+                    dist = np.linalg.norm(lastpos[:, None] - pts[good][None], axis=-1)
+                    r, c = linear_sum_assignment(np.where(np.isfinite(dist), dist, _BIG))
+                    for t, g in zip(lost[r], good[c], strict=True):
+                        kf.start(t, pts[g], cov[g], vel_sigma)
+                        last[t], last_cand[t] = fi, cand[g]
+                        store(int(f), int(t), pts[g], cov[g], float(np.nanmean(rep[:, g])), cand[g])
+    if not rows["frame"]:
+        raise Zf3dError(
+            f"fuse3d: no cross-view pairing within gate_mm={p['gate_mm']} mm in any frame; "
+            "check the calibration or raise fuse3d.gate_mm"
+        )
+    cov = np.stack(rows["R"])
+    cand = np.stack(rows["cand"])
+    out = pd.DataFrame({"frame": rows["frame"], "id": rows["id"]})
+    out[["x", "y", "z"]] = np.stack(rows["z"])
+    for name, (i, j) in COV_ENTRIES.items():
+        out[name] = cov[:, i, j]
+    out["n_views"] = (cand >= 0).sum(axis=1)
+    out["reproj_px"] = rows["reproj"]
+    for v, (name, vw) in enumerate(zip(names, views, strict=True)):
+        out[f"id_{name}"] = np.where(cand[:, v] >= 0, vw.ids[np.maximum(cand[:, v], 0)], -1)
+    return out.sort_values(["frame", "id"]).reset_index(drop=True)
+
+
+def covariances(table: pd.DataFrame) -> np.ndarray:
+    """The ``cov_*`` columns of a table as an array (n, 3, 3), mm^2."""
+    cov = np.empty((len(table), 3, 3))
+    for name, (i, j) in COV_ENTRIES.items():
+        cov[:, i, j] = cov[:, j, i] = table[name].to_numpy(float)
+    return cov
 
 
 def fuse(
@@ -248,7 +418,8 @@ def fuse(
     DataFrame
         ``frame, id, x, y, z`` (mm), ``vx, vy, vz`` (mm/s), ``sigma_mm`` (smoother
         position std), ``n_views`` (views of the raw measurement, 0 = bridged by the motion
-        prior), ``reproj_px`` (reprojection error of the raw measurement), ``ray_mm``.
+        prior), ``reproj_px`` (reprojection error of the raw measurement), ``id_<view>``
+        (the 2D id used in each view, -1 if none).
     """
     from zf3d.smooth import smooth_track  # the only gtsam user
 
@@ -258,18 +429,16 @@ def fuse(
     missing = [v for v in group.names if v not in tracks]
     if missing:
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
-    pairs = associate(group, tracks, p)
-    if pairs.empty:
-        raise Zf3dError(
-            "fuse3d: no cross-view pairing within gate_mm="
-            f"{p['gate_mm']} mm in any frame; check the calibration or raise fuse3d.gate_mm"
-        )
-    pts = triangulate_pairs(group, tracks, pairs)
-    linked = link(pts, n_fish, group.names, p)
+    linked = link3d(group, tracks, n_fish, fps, p)
     out = []
     sm = p["smoother"]
-    for fid, g in tqdm(linked.groupby("id"), desc="smooth", unit="fish", leave=False):
-        g = g.sort_values("frame")
+    # One smoothing run per segment: a track lost for longer than max_gap_frames is not
+    # bridged across its gap.
+    linked = linked.sort_values(["id", "frame"])
+    new_seg = (linked["id"].diff() != 0) | (linked["frame"].diff() > p["max_gap_frames"] + 1)
+    segments = linked.groupby(new_seg.cumsum())
+    for _, g in tqdm(segments, desc="smooth", unit="segment", leave=False):
+        fid = g["id"].iloc[0]
         frames = np.arange(g["frame"].min(), g["frame"].max() + 1)
         dense = g.set_index("frame").reindex(frames)
         meas = dense[["x", "y", "z"]].to_numpy(float)
@@ -277,6 +446,7 @@ def fuse(
             res = smooth_track(
                 meas,
                 fps,
+                covariances=covariances(dense),
                 measurement_sigma_mm=sm["measurement_sigma_mm"],
                 accel_sigma_mm_s2=sm["accel_sigma_mm_s2"],
                 robust=sm["robust"],
@@ -300,15 +470,19 @@ def fuse(
                 "sigma_mm": sig,
                 "n_views": dense["n_views"].fillna(0).astype(int).to_numpy(),
                 "reproj_px": dense["reproj_px"].to_numpy(float),
-                "ray_mm": dense["ray_mm"].to_numpy(float),
+                **{
+                    c: dense[c].fillna(-1).astype(int).to_numpy()
+                    for c in dense.columns
+                    if c.startswith("id_")
+                },
             }
         )
         out.append(df)
     res = pd.concat(out, ignore_index=True).sort_values(["frame", "id"]).reset_index(drop=True)
     log.info(
-        "fused %d views: %d pairings, %d 3D rows for %d ids, median reprojection %.2f px",
+        "fused %d views: %d measured 3D points, %d 3D rows for %d ids, median reprojection %.2f px",
         len(group),
-        len(pairs),
+        len(linked),
         len(res),
         res["id"].nunique(),
         float(np.nanmedian(res["reproj_px"])) if res["reproj_px"].notna().any() else float("nan"),

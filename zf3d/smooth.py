@@ -66,6 +66,7 @@ def _motion_factor(dt: float, q: float, keys: list[int]) -> gtsam.CustomFactor:
 def smooth_track(
     points: np.ndarray,
     fps: float,
+    covariances: np.ndarray | None = None,
     measurement_sigma_mm: float = 1.0,
     accel_sigma_mm_s2: float = 3000.0,
     robust: str = "huber",
@@ -81,8 +82,11 @@ def smooth_track(
         motion prior bridges. At least one row must be finite.
     fps : float
         Frame rate, 1/s.
+    covariances : ndarray, shape (n_frames, 3, 3), optional
+        Covariance of each triangulated point, mm^2 (from the triangulation); rows that are
+        not finite fall back to ``measurement_sigma_mm``.
     measurement_sigma_mm : float
-        Standard deviation of a triangulated point, mm.
+        Standard deviation of a triangulated point when no covariance is given, mm.
     accel_sigma_mm_s2 : float
         Standard deviation of the white-noise acceleration, mm/s^2 (spectral density
         ``q = sigma^2 dt``).
@@ -100,27 +104,31 @@ def smooth_track(
     q = accel_sigma_mm_s2**2 * dt
 
     # Noise models.
-    base = gtsam.noiseModel.Isotropic.Sigma(3, measurement_sigma_mm)
     if robust == "huber":
-        meas_noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base
-        )
+        kernel = gtsam.noiseModel.mEstimator.Huber.Create(robust_k)
     elif robust == "cauchy":
-        meas_noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k), base
-        )
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k)
     else:
-        meas_noise = base
+        kernel = None
+    isotropic = gtsam.noiseModel.Isotropic.Sigma(3, measurement_sigma_mm)
+
+    def meas_noise(k: int):
+        base = isotropic
+        if covariances is not None and np.isfinite(covariances[k]).all():
+            base = gtsam.noiseModel.Gaussian.Covariance(covariances[k])
+        return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
 
     # Graph.
     graph = gtsam.NonlinearFactorGraph()
     for k in np.flatnonzero(ok):
-        graph.add(gtsam.PriorFactorPoint3(X(int(k)), pts[k], meas_noise))
+        graph.add(gtsam.PriorFactorPoint3(X(int(k)), pts[k], meas_noise(int(k))))
     for k in range(n - 1):
         graph.add(_motion_factor(dt, q, [X(k), V(k), X(k + 1), V(k + 1)]))
     if ok.sum() == 1:
         # A lone measurement leaves the velocity free: pin it weakly at rest.
-        graph.add(gtsam.PriorFactorPoint3(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1e3)))
+        graph.add(
+            gtsam.PriorFactorPoint3(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1e3))
+        )
 
     # Initial values: linear interpolation over gaps.
     idx = np.arange(n)

@@ -798,7 +798,9 @@ def _write_all(
                     if _pose_ok([cam], R_w, o_w, 60.0):
                         break
                 else:
-                    raise Zf3dError("synth: could not place a single-view board; use a larger image")
+                    raise Zf3dError(
+                        "synth: could not place a single-view board; use a larger image"
+                    )
                 img = render_board(cam, R_w, o_w, grids[cam.name], rng)
                 # Stems unique to the camera, so no other view pairs with them.
                 path = root / "calib" / cam.name / f"solo_{100 * (ci + 1) + b:03d}.png"

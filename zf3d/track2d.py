@@ -24,6 +24,7 @@ image frame, time in frames. ``major``/``minor`` are full axis lengths.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import logging
 from collections.abc import Iterable
@@ -57,12 +58,14 @@ OUTPUT_COLUMNS = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob
 N_POINTS = 80  # sample points per particle ellipse
 EXTRA_SLOT_PENALTY = 0.3  # score cost of each fish beyond a blob's area-estimated capacity
 PROXIMITY_BONUS = 0.05  # score for a blob near the fish's prediction (re-acquires lost fish)
-PROXIMITY_OFFSET = 0.01  # so that far blobs score below coasting (0)
+PROXIMITY_OFFSET = 0.01  # far blobs score slightly below 0
+LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above an extra slot
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
 MAX_STEP_GAIN = 1.5  # L_t is clipped to [0, MAX_STEP_GAIN * max(last three steps)]
 BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers from bad predictions)
 SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
+MAX_BACKWARD_FRAMES = 300  # frames before initialisation kept (as masks) for the backward pass
 SPLIT_BLEND = 0.5  # merged fish: estimate = blend of particle mean and its split-pixel centroid
 
 
@@ -480,16 +483,23 @@ def split_blob(
 
 
 def allocate_fish(areas: np.ndarray, n_fish: int) -> np.ndarray:
-    """Share ``n_fish`` among blobs in proportion to their areas (D'Hondt highest averages).
+    """Share ``n_fish`` among blobs: one per blob first, the rest by area.
+
+    Every blob holds at least one fish (a small blob is a fish seen end-on, not noise:
+    noise is removed by ``min_area_px``), largest blobs first when there are more blobs
+    than fish; the remaining fish go to blobs in proportion to their areas (D'Hondt highest
+    averages).
 
     Returns
     -------
     ndarray, shape (K,), int
-        Fish per blob; sums to ``n_fish``.
+        Fish per blob; sums to ``n_fish`` (or to K when K < ``n_fish`` is impossible).
     """
     areas = np.asarray(areas, dtype=np.float64)
     count = np.zeros(areas.size, dtype=np.int64)
-    for _ in range(n_fish):
+    order = np.argsort(-areas, kind="stable")
+    count[order[:n_fish]] = 1
+    for _ in range(n_fish - int(count.sum())):
         count[np.argmax(areas / (count + 1))] += 1
     return count
 
@@ -524,7 +534,10 @@ class ParticleTracker:
 
     # -- helpers
     def _capacity(self, areas: np.ndarray) -> np.ndarray:
-        return np.maximum(1, np.floor(areas / self.area_ref + 0.3)).astype(np.int64)
+        by_area = np.maximum(1, np.floor(areas / self.area_ref + 0.3)).astype(np.int64)
+        # The number of fish is known: every fish is in some blob, so the blobs share all
+        # n fish in proportion to their areas, even when the area estimate says fewer.
+        return np.maximum(by_area, allocate_fish(areas, self.n))
 
     def _init(self, blobs: pd.DataFrame) -> bool:
         areas = blobs["area"].to_numpy(float)
@@ -627,7 +640,9 @@ class ParticleTracker:
             gate = np.maximum(self.a, 4.0) * (1.5 + 0.5 * np.minimum(self.coast_count, 10))
             d2 = ((pred[:, None, :] - bxy[None]) ** 2).sum(-1)
             prox = PROXIMITY_BONUS * np.exp(-0.5 * d2 / gate[:, None] ** 2) - PROXIMITY_OFFSET
-            assigned = assign_blobs(S + prox, self._capacity(barea))
+            # Coasting scores below a free slot of a far blob, so a lost fish takes the
+            # slot that the known fish count leaves open rather than coasting forever.
+            assigned = assign_blobs(S + prox, self._capacity(barea), coast_score=LOST_COAST_SCORE)
         counts = np.bincount(assigned[assigned >= 0], minlength=max(K, 1))
         n_in_blob = np.where(assigned >= 0, counts[np.maximum(assigned, 0)], 0)
 
@@ -787,7 +802,18 @@ def track(
             pol = polarity(sample, background)
     background = np.asarray(background, dtype=np.float32)
     cols: dict[str, list] = {c: [] for c in OUTPUT_COLUMNS}
+
+    def emit(t: int, out: dict) -> None:
+        cols["frame"].append(np.full(tracker.n, t))
+        cols["id"].append(np.arange(tracker.n))
+        for c in OUTPUT_COLUMNS[2:]:
+            cols[c].append(np.asarray(out[c]))
+
     seen = 0
+    # Frames before the first one that shows n_fish fish (fish merged at the start) are
+    # kept as masks and tracked backwards from that frame afterwards, so they get rows too.
+    early: list[tuple[int, np.ndarray]] = []
+    backward: ParticleTracker | None = None
     for t, frame in enumerate(tqdm(frames, total=n_frames, desc="track2d", disable=None)):
         frame = np.asarray(frame)
         if frame.ndim != 2:
@@ -800,17 +826,24 @@ def track(
         out = tracker.update(labels, blobs)
         seen += 1
         if out is None:
+            if len(early) < MAX_BACKWARD_FRAMES:
+                early.append((t, mask))
             continue
-        cols["frame"].append(np.full(tracker.n, t))
-        cols["id"].append(np.arange(tracker.n))
-        for c in OUTPUT_COLUMNS[2:]:
-            cols[c].append(np.asarray(out[c]))
+        if early and backward is None:
+            backward = copy.deepcopy(tracker)
+        emit(t, out)
+    if backward is not None:
+        log.info("tracking the %d frames before initialisation backwards", len(early))
+        for t, mask in reversed(early):
+            labels, blobs = find_blobs(mask, p["min_area_px"])
+            emit(t, backward.update(labels, blobs))
     if not cols["frame"]:
         raise Zf3dError(
             f"track: no frame of {seen} showed {n_fish} fish (blobs too few or too small); "
             "check n_fish, track2d.threshold, track2d.polarity and track2d.min_area_px"
         )
     df = pd.DataFrame({c: np.concatenate(v) for c, v in cols.items()})
+    df = df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
     df = df.astype({"frame": np.int64, "id": np.int64, "n_in_blob": np.int64, "coasting": bool})
     log.info(
         "tracked %d fish over %d frames (%.1f %% coasting rows)",

@@ -25,29 +25,64 @@ def _env():
 
 def _snakemake(tmp_path, exp, results, *extra):
     cmd = [
-        sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
-        "--cores", "2", "--directory", str(tmp_path),
-        "--config", f"experiments={exp}", f"results={results}", *extra,
+        sys.executable,
+        "-m",
+        "snakemake",
+        "--snakefile",
+        str(REPO / "Snakefile"),
+        "--cores",
+        "2",
+        "--directory",
+        str(tmp_path),
+        "--config",
+        f"experiments={exp}",
+        f"results={results}",
+        *extra,
     ]
     proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 
 
+def _job_stats(text: str) -> dict[str, int]:
+    """Parse snakemake's 'Job stats' table: job name -> count."""
+    jobs = {}
+    lines = text.split("Job stats:")[-1].splitlines()
+    for line in lines[3:]:
+        parts = line.split()
+        if len(parts) != 2 or not parts[1].isdigit():
+            break
+        jobs[parts[0]] = int(parts[1])
+    return jobs
+
+
 @pytest.fixture(scope="module")
 def stereo_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("stereo")
-    exp = make_experiment(tmp / "exp3", fish=3, frames=120, seed=3, image_size=(480, 384), n_boards=10)
+    exp = make_experiment(
+        tmp / "exp3", fish=3, frames=120, seed=3, image_size=(480, 384), n_boards=10
+    )
     _snakemake(tmp, exp, tmp / "results")
     return exp, tmp / "results" / "exp3"
 
 
 def test_stereo_output_contract(stereo_run):
     exp, out = stereo_run
-    for f in ["calibration.yaml", "calibration_qc.png", "tracks2d/top.csv", "tracks2d/front.csv",
-              "tracks3d.csv", "tracks3d.meta.yaml", "summary.csv", "trajectories.png",
-              "evaluation.json", "logs/calibrate.log", "logs/track2d_top.log",
-              "logs/fuse3d.log", "logs/export.log"]:
+    for f in [
+        "calibration.yaml",
+        "calibration_qc.png",
+        "tracks2d/top.csv",
+        "tracks2d/front.csv",
+        "tracks3d.csv",
+        "tracks3d.meta.yaml",
+        "summary.csv",
+        "trajectories.png",
+        "evaluation.json",
+        "logs/calibrate.log",
+        "logs/track2d_top.log",
+        "logs/fuse3d.log",
+        "logs/export.log",
+    ]:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     t3 = pd.read_csv(out / "tracks3d.csv")
     assert list(t3.columns[:5]) == ["frame", "id", "x", "y", "z"]
@@ -70,13 +105,17 @@ def test_rerun_is_a_no_op_and_param_change_reruns_only_dependents(stereo_run, tm
     cwd = results.parent
     dry = _snakemake(cwd, exp, results, "-n")
     assert "Nothing to be done" in dry.stdout + dry.stderr
-    dry = _snakemake(cwd, exp, results, "-n", "--config", "fuse3d={'gate_mm': 9.0}")
-    text = dry.stdout + dry.stderr
-    assert "fuse3d" in text and "track2d" not in text.split("Job stats")[-1].split("Reasons")[0]
+    override = tmp_path / "override.yaml"
+    override.write_text("fuse3d:\n  gate_mm: 9.0\n")
+    dry = _snakemake(cwd, exp, results, "-n", "--configfile", str(override))
+    jobs = _job_stats(dry.stdout + dry.stderr)
+    assert jobs.get("fuse3d") == 1 and "track2d" not in jobs and "calibrate" not in jobs, jobs
 
 
 def test_mono_workflow(tmp_path):
-    exp = make_experiment(tmp_path / "mono", fish=3, frames=80, mono=True, seed=4, image_size=(480, 384), n_boards=6)
+    exp = make_experiment(
+        tmp_path / "mono", fish=3, frames=80, mono=True, seed=4, image_size=(480, 384), n_boards=6
+    )
     _snakemake(tmp_path, exp, tmp_path / "results")
     out = tmp_path / "results" / "mono"
     assert (out / "tracks2d" / "top.csv").is_file()
@@ -87,9 +126,16 @@ def test_mono_workflow(tmp_path):
 
 
 def test_zf3d_run_writes_the_contract_into_out(tmp_path):
-    exp = make_experiment(tmp_path / "m2", fish=2, frames=40, mono=True, seed=5, image_size=(480, 384), n_boards=5)
+    exp = make_experiment(
+        tmp_path / "m2", fish=2, frames=40, mono=True, seed=5, image_size=(480, 384), n_boards=5
+    )
     out = tmp_path / "custom_out"
-    proc = subprocess.run([sys.executable, "-m", "zf3d", "run", str(exp), "--out", str(out)],
-                          env=_env(), capture_output=True, text=True, cwd=tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "zf3d", "run", str(exp), "--out", str(out)],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (out / "tracks2d" / "top.csv").is_file() and (out / "summary.csv").is_file()

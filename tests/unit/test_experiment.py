@@ -93,7 +93,17 @@ def test_cli_reports_one_line_and_exit_2(tmp_path, capsys):
 def test_cli_evaluate_writes_json(tmp_path, capsys):
     table = tmp_path / "t.csv"
     table.write_text("frame,id,x,y,z\n0,0,1,2,3\n1,0,1,2,3\n")
-    rc = main(["evaluate", str(table), str(table), "--threshold", "10", "--json", str(tmp_path / "m.json")])
+    rc = main(
+        [
+            "evaluate",
+            str(table),
+            str(table),
+            "--threshold",
+            "10",
+            "--json",
+            str(tmp_path / "m.json"),
+        ]
+    )
     assert rc == 0
     assert "MOTA" in capsys.readouterr().out
     assert json.loads((tmp_path / "m.json").read_text())["mota"] == 1.0

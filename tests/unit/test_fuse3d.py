@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 
 from zf3d.evaluate import evaluate
-from zf3d.fuse3d import associate, fuse, link, triangulate_pairs
+from zf3d.fuse3d import associate, fuse, link3d
 
 
 def _scene(stereo_group, n_fish=4, n_frames=90, seed=0):
@@ -27,33 +27,53 @@ def _scene(stereo_group, n_fish=4, n_frames=90, seed=0):
 
 def test_association_pairs_the_same_fish(stereo_group):
     gt, tracks = _scene(stereo_group)
-    pairs = associate(stereo_group, tracks)
-    pts = triangulate_pairs(stereo_group, tracks, pairs)
-    assert len(pairs) == len(gt)
-    assert pts["reproj_px"].median() < 0.5
-    # Every triangulated point is within 1 mm of some true fish in its frame.
-    merged = pts.merge(gt, on="frame", suffixes=("", "_gt"))
-    d = np.linalg.norm(merged[["x", "y", "z"]].to_numpy() - merged[["x_gt", "y_gt", "z_gt"]].to_numpy(), axis=1)
-    nearest = merged.assign(d=d).groupby(["frame", "id_top"])["d"].min()
-    assert nearest.quantile(0.99) < 1.0
+    xy = [
+        tracks[v][tracks[v]["frame"] == 10].sort_values("id")[["x", "y"]].to_numpy()
+        for v in ("top", "front")
+    ]
+    pairs = associate(stereo_group, xy, gate_mm=5.0)
+    assert len(pairs) == 4
+    ids_top = np.sort(tracks["top"]["id"].unique())[pairs[:, 0]]
+    ids_front = np.sort(tracks["front"]["id"].unique())[pairs[:, 1]]
+    # The scene's per-view permutations map a 3D fish to (top id, front id): recover them.
+    truth = {}
+    for i in range(4):
+        t = tracks["top"][(tracks["top"]["frame"] == 10)]
+        f = tracks["front"][(tracks["front"]["frame"] == 10)]
+        P = gt[(gt["frame"] == 10) & (gt["id"] == i)][["x", "y", "z"]].to_numpy()
+        pt = stereo_group["top"].project(P)[0]
+        pf = stereo_group["front"].project(P)[0]
+        a = int(t.iloc[np.argmin(np.linalg.norm(t[["x", "y"]].to_numpy() - pt, axis=1))]["id"])
+        b = int(f.iloc[np.argmin(np.linalg.norm(f[["x", "y"]].to_numpy() - pf, axis=1))]["id"])
+        truth[a] = b
+    assert {int(a): int(b) for a, b in zip(ids_top, ids_front, strict=True)} == truth
 
 
-def test_link_keeps_n_identities_and_fuse_scores_well(stereo_group):
+def test_link3d_keeps_n_identities_and_fuse_scores_well(stereo_group):
     gt, tracks = _scene(stereo_group)
+    linked = link3d(stereo_group, tracks, n_fish=4, fps=30.0)
+    assert linked["id"].nunique() == 4 and linked.groupby("frame")["id"].nunique().max() == 4
+    assert linked["reproj_px"].median() < 0.5
     res = fuse(stereo_group, tracks, n_fish=4, fps=30.0)
     assert sorted(res["id"].unique()) == [0, 1, 2, 3]
     m = evaluate(res, gt, threshold=5.0)
     assert m["mota"] > 0.99 and m["idf1"] > 0.99 and m["num_switches"] == 0
-    assert {"vx", "sigma_mm", "n_views", "reproj_px"} <= set(res.columns)
+    assert {"vx", "sigma_mm", "n_views", "reproj_px", "id_top", "id_front"} <= set(res.columns)
+    assert m["motp"] < 0.5  # mm
 
 
-def test_link_never_exceeds_n_fish():
-    rng = np.random.default_rng(3)
-    rows = [
-        {"frame": f, "id_top": k, "id_front": k, "x": x, "y": 0.0, "z": 0.0}
-        for f in range(20)
-        for k, x in enumerate(rng.uniform(0, 500, 6))
-    ]
-    out = link(pd.DataFrame(rows), n_fish=3, views=["top", "front"])
-    assert out["id"].nunique() <= 3
-    assert out.groupby("frame")["id"].nunique().max() <= 3
+def test_link3d_never_exceeds_n_fish(stereo_group):
+    gt, tracks = _scene(stereo_group, n_fish=6)
+    linked = link3d(stereo_group, tracks, n_fish=3, fps=30.0)
+    assert linked["id"].nunique() <= 3
+    assert linked.groupby("frame")["id"].nunique().max() <= 3
+
+
+def test_a_view_losing_a_fish_leaves_a_gap_the_smoother_bridges(stereo_group):
+    gt, tracks = _scene(stereo_group)
+    top = tracks["top"]
+    drop = (top["frame"].between(40, 45)) & (top["id"] == top["id"].iloc[0])
+    res = fuse(stereo_group, {**tracks, "top": top[~drop]}, n_fish=4, fps=30.0)
+    assert res.groupby("frame")["id"].nunique().min() == 4
+    m = evaluate(res, gt, threshold=5.0)
+    assert m["num_switches"] == 0 and m["mota"] > 0.99
