@@ -5,10 +5,11 @@ per frame. Factors, in the order of GTSAM's examples:
 
 - noise models: robust (Huber / Cauchy) isotropic noise on measurements, so a wrong
   cross-view association pulls little; a white-noise-acceleration motion model;
-- graph: a prior on each triangulated point; a constant-velocity motion factor between
-  consecutive frames (``x_{k+1} = x_k + v_k dt``, ``v_{k+1} = v_k``, with the exact
-  discrete covariance ``q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` of white acceleration noise
-  of spectral density ``q``), so gaps are bridged by the motion prior;
+- graph: a prior on each triangulated point (with its covariance); a white-noise-on-
+  acceleration motion factor (``WnoaMotionFactorPoint3``: ``x_{k+1} = x_k + v_k dt``,
+  ``v_{k+1} = v_k`` with the exact discrete covariance ``q [[dt^3/3, dt^2/2], [dt^2/2,
+  dt]]`` of spectral density ``q``) between consecutive frames, so gaps are bridged by
+  the motion prior;
 - initial values: measurements interpolated over gaps, finite-difference velocities;
 - optimizer: Levenberg-Marquardt; marginal covariances of the positions.
 """
@@ -42,25 +43,6 @@ class SmoothResult:
     positions: np.ndarray
     velocities: np.ndarray
     sigma: np.ndarray
-
-
-def _motion_factor(dt: float, q: float, keys: list[int]) -> gtsam.CustomFactor:
-    I3 = np.eye(3)
-    cov = q * np.block([[dt**3 / 3 * I3, dt**2 / 2 * I3], [dt**2 / 2 * I3, dt * I3]])
-    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
-    Z = np.zeros((3, 3))
-    J = [np.vstack([-I3, Z]), np.vstack([-dt * I3, -I3]), np.vstack([I3, Z]), np.vstack([Z, I3])]
-
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-        k = this.keys()
-        x0, v0 = values.atPoint3(k[0]), values.atPoint3(k[1])
-        x1, v1 = values.atPoint3(k[2]), values.atPoint3(k[3])
-        if H is not None:
-            for i in range(4):
-                H[i] = J[i]
-        return np.concatenate([x1 - x0 - v0 * dt, v1 - v0])
-
-    return gtsam.CustomFactor(noise, keys, error)
 
 
 def smooth_track(
@@ -122,8 +104,15 @@ def smooth_track(
     graph = gtsam.NonlinearFactorGraph()
     for k in np.flatnonzero(ok):
         graph.add(gtsam.PriorFactorPoint3(X(int(k)), pts[k], meas_noise(int(k))))
+    q_psd = np.full((3, 1), q)
     for k in range(n - 1):
-        graph.add(_motion_factor(dt, q, [X(k), V(k), X(k + 1), V(k + 1)]))
+        graph.add(
+            gtsam.WnoaMotionFactorPoint3(
+                gtsam.StateData(X(k), V(k), k * dt),
+                gtsam.StateData(X(k + 1), V(k + 1), (k + 1) * dt),
+                q_psd,
+            )
+        )
     if ok.sum() == 1:
         # A lone measurement leaves the velocity free: pin it weakly at rest.
         graph.add(
