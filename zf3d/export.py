@@ -76,8 +76,8 @@ def trajectory_figure(
         ax.set_xlabel(f"{a} ({unit})")
         ax.set_ylabel(f"{b} ({unit})")
         ax.set_aspect("equal", adjustable="datalim")
-        if b == "y" and unit == "px":
-            ax.invert_yaxis()  # image rows grow downwards
+        if (b == "y" and unit == "px") or b == "z":
+            ax.invert_yaxis()  # image rows and depth (camera z) grow downwards
         ax.set_title(f"{a}-{b}")
     axes[0][0].legend(fontsize=7, loc="best", ncol=2)
     fig.tight_layout()
