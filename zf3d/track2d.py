@@ -67,6 +67,10 @@ BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers fr
 SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
 MAX_BACKWARD_FRAMES = 300  # frames before initialisation kept (as masks) for the backward pass
 SPLIT_BLEND = 0.5  # merged fish: estimate = blend of particle mean and its split-pixel centroid
+JOINT_ROUNDS = 3  # coordinate-ascent rounds of the joint likelihood in a merged blob
+JOINT_OVERLAP = 0.3  # value of a blob point already inside another fish's ellipse (soft exclusion)
+JOINT_OUTSIDE = 0.5  # cost of an ellipse point off the blob
+JOINT_SHARPNESS = 20.0  # particle weight = exp(JOINT_SHARPNESS * joint score)
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -482,6 +486,99 @@ def split_blob(
     return owner
 
 
+def ellipse_cover(
+    pts: np.ndarray, centres: np.ndarray, major: np.ndarray, minor: np.ndarray, angle_deg: np.ndarray
+) -> np.ndarray:
+    """How many of the given ellipses contain each point.
+
+    Parameters
+    ----------
+    pts : ndarray, shape (..., 2)
+        Points, px.
+    centres : ndarray, shape (J, 2)
+    major, minor, angle_deg : ndarray, shape (J,)
+        Full axes (px) and axis angles (deg).
+
+    Returns
+    -------
+    ndarray, shape ``pts.shape[:-1]``, int
+    """
+    count = np.zeros(pts.shape[:-1], dtype=np.int64)
+    for c, a, b, ang in zip(centres, major, minor, angle_deg, strict=True):
+        th = np.radians(ang)
+        dx, dy = pts[..., 0] - c[0], pts[..., 1] - c[1]
+        u = (np.cos(th) * dx + np.sin(th) * dy) / max(0.5 * a, 1.0)
+        v = (-np.sin(th) * dx + np.cos(th) * dy) / max(0.5 * b, 1.0)
+        count += u * u + v * v <= 1.0
+    return count
+
+
+def joint_weights(
+    pos: np.ndarray,
+    delta: np.ndarray,
+    pts: np.ndarray,
+    on_blob: np.ndarray,
+    major: np.ndarray,
+    minor: np.ndarray,
+    centres: np.ndarray,
+    axes: np.ndarray,
+    rounds: int = JOINT_ROUNDS,
+    overlap: float = JOINT_OVERLAP,
+    outside: float = JOINT_OUTSIDE,
+    sharpness: float = JOINT_SHARPNESS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint likelihood of the ``m`` fish sharing one blob, by coordinate ascent.
+
+    Fish ``i``'s particle scores the mean over its ellipse points of: 1 on a blob point no
+    other fish's current ellipse covers, ``overlap ** c`` on a blob point ``c`` other
+    ellipses cover (fish do overlap in projection, so the exclusion is soft) and
+    ``-outside`` off the blob; its weight is ``exp(sharpness * score)``. The fish's current
+    ellipse then moves to its weighted particle mean (axis: weighted axial mean) before the
+    next fish is scored, for ``rounds`` rounds. The particles thus spread over the blob so
+    that the union of the ellipses covers it.
+
+    Parameters
+    ----------
+    pos : ndarray, shape (m, P, 2)
+        Particle positions, px.
+    delta : ndarray, shape (m, P)
+        Particle orientations, deg.
+    pts : ndarray, shape (m, P, q, 2)
+        The particles' ellipse sample points, px.
+    on_blob : ndarray, shape (m, P, q), bool
+        Whether each point lies on the blob.
+    major, minor : ndarray, shape (m,)
+        Full axes of each fish's ellipse, px.
+    centres, axes : ndarray, shapes (m, 2) and (m,)
+        Starting ellipse centres (px) and axis angles (deg).
+
+    Returns
+    -------
+    w : ndarray, shape (m, P)
+        Normalised particle weights.
+    centres, axes : ndarray, shapes (m, 2) and (m,)
+        The final ellipse centres and axis angles.
+    """
+    m, n_part = delta.shape
+    c = np.array(centres, dtype=np.float64)
+    ax = np.array(axes, dtype=np.float64)
+    w = np.full((m, n_part), 1.0 / n_part)
+    d2 = np.radians(2.0 * delta)
+    cos2, sin2 = np.cos(d2), np.sin(d2)
+    for _ in range(max(1, rounds)):
+        for i in range(m):
+            others = np.arange(m) != i
+            cover = ellipse_cover(pts[i], c[others], major[others], minor[others], ax[others])
+            val = np.where(on_blob[i], overlap ** cover.astype(np.float64), -outside)
+            s = sharpness * val.mean(axis=-1)
+            wi = np.exp(s - s.max())
+            wi /= wi.sum()
+            w[i] = wi
+            c[i] = wi @ pos[i]
+            ax[i] = 0.5 * np.degrees(np.arctan2(wi @ sin2[i], wi @ cos2[i]))
+    return w, c, ax
+
+
 def allocate_fish(areas: np.ndarray, n_fish: int) -> np.ndarray:
     """Share ``n_fish`` among blobs: one per blob first, the rest by area.
 
@@ -646,38 +743,9 @@ class ParticleTracker:
         counts = np.bincount(assigned[assigned >= 0], minlength=max(K, 1))
         n_in_blob = np.where(assigned >= 0, counts[np.maximum(assigned, 0)], 0)
 
-        # ---- several fish in one blob: split its pixels with the predicted ellipses
+        # ---- several fish in one blob: joint likelihood (soft exclusion of the other fish)
         fish_label = assigned + 1
         merged_blobs = np.flatnonzero(counts > 1) if K else np.zeros(0, dtype=np.int64)
-        if merged_blobs.size:
-            w0 = weigh(plab, fish_label) + 1e-12
-            w0 = w0 / w0.sum(axis=1, keepdims=True)
-            c0 = (w0[..., None] * self.pos).sum(axis=1)
-            ang0 = self.delta[np.arange(n), w0.argmax(axis=1)]
-            sub = labels.copy()
-            split_c = np.full((n, 2), np.nan)
-            ys, xs = np.nonzero(labels)
-            lv = labels[ys, xs]
-            for k in merged_blobs:
-                fish = np.flatnonzero(assigned == k)
-                sel = lv == k + 1
-                owner = split_blob(
-                    xs[sel].astype(float),
-                    ys[sel].astype(float),
-                    c0[fish],
-                    self.a[fish],
-                    self.b[fish],
-                    ang0[fish],
-                )
-                sub[ys[sel], xs[sel]] = K + 1 + fish[owner]
-                fish_label[fish] = K + 1 + fish
-                cnt = np.bincount(owner, minlength=fish.size)
-                have = cnt > 0
-                split_c[fish[have], 0] = np.bincount(owner, xs[sel], fish.size)[have] / cnt[have]
-                split_c[fish[have], 1] = np.bincount(owner, ys[sel], fish.size)[have] / cnt[have]
-            plab = lookup_labels(sub, pts)
-
-        # ---- weights, estimates
         w = weigh(plab, fish_label)
         coasting = w.sum(axis=1) <= 0
         isolated = n_in_blob == 1
@@ -686,8 +754,39 @@ class ParticleTracker:
         est = (w[..., None] * self.pos).sum(axis=1)
         best = w.argmax(axis=1)
         axis = self.delta[np.arange(n), best]
-        if merged_blobs.size and SPLIT_BLEND > 0:
-            use = ~np.isnan(split_c[:, 0]) & ~coasting
+        if merged_blobs.size:
+            split_c = np.full((n, 2), np.nan)
+            if SPLIT_BLEND > 0:
+                ys, xs = np.nonzero(labels)
+                lv = labels[ys, xs]
+            for k in merged_blobs:
+                fish = np.flatnonzero((assigned == k) & ~coasting)
+                if fish.size < 2:
+                    continue
+                wj, cj, aj = joint_weights(
+                    self.pos[fish],
+                    self.delta[fish],
+                    pts[fish],
+                    plab[fish] == k + 1,
+                    self.a[fish],
+                    self.b[fish],
+                    est[fish],
+                    axis[fish],
+                    JOINT_ROUNDS,
+                    JOINT_OVERLAP,
+                    JOINT_OUTSIDE,
+                    JOINT_SHARPNESS,
+                )
+                w[fish], est[fish], axis[fish] = wj, cj, aj
+                if SPLIT_BLEND > 0:
+                    sel = lv == k + 1
+                    fx, fy = xs[sel].astype(float), ys[sel].astype(float)
+                    owner = split_blob(fx, fy, cj, self.a[fish], self.b[fish], aj, n_iter=1)
+                    cnt = np.bincount(owner, minlength=fish.size)
+                    have = cnt > 0
+                    split_c[fish[have], 0] = np.bincount(owner, fx, fish.size)[have] / cnt[have]
+                    split_c[fish[have], 1] = np.bincount(owner, fy, fish.size)[have] / cnt[have]
+            use = ~np.isnan(split_c[:, 0])
             est[use] = (1 - SPLIT_BLEND) * est[use] + SPLIT_BLEND * split_c[use]
         major, minor = self.a.copy(), self.b.copy()
         if isolated.any():

@@ -139,3 +139,25 @@ def test_zf3d_run_writes_the_contract_into_out(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (out / "tracks2d" / "top.csv").is_file() and (out / "summary.csv").is_file()
+
+
+def test_snakemake_lint_is_clean(tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "snakemake",
+            "--snakefile",
+            str(REPO / "Snakefile"),
+            "--lint",
+            "--directory",
+            str(tmp_path),
+            "--config",
+            f"experiments={tmp_path}",
+        ],
+        env=_env(),
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "Lints for" not in proc.stdout + proc.stderr

@@ -1,0 +1,49 @@
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from zf3d.io.experiment import validate
+from zf3d.workflow import json_arg, targets
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _exp(root: Path, views=("top", "front"), gt=True):
+    root.mkdir(parents=True)
+    (root / "experiment.yaml").write_text(f"fish: 2\nviews: [{', '.join(views)}]\n")
+    for v in views:
+        (root / "detections").mkdir(exist_ok=True)
+        (root / "detections" / f"{v}.csv").write_text("frame,x,y\n")
+    if gt:
+        (root / "gt").mkdir()
+        (root / "gt" / "tracks3d.csv").write_text("frame,id,x,y,z\n")
+    return root
+
+
+def test_config_validates_with_defaults():
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    schema = yaml.safe_load((REPO / "config" / "schema.yaml").read_text())
+    validate(cfg, schema, REPO / "config" / "config.yaml")
+    bad = {**cfg, "track2d": {"particles": "many"}}
+    with pytest.raises(Exception, match="particles"):
+        validate(bad, schema, Path("config.yaml"))
+
+
+def test_targets_list_the_output_contract(tmp_path):
+    _exp(tmp_path / "exps" / "a")
+    _exp(tmp_path / "exps" / "b", views=("top",), gt=False)
+    t = targets({"experiments": str(tmp_path / "exps"), "results": str(tmp_path / "res")})
+    a, b = t[f"{tmp_path}/res/a"], t[f"{tmp_path}/res/b"]
+    assert f"{a.out}/tracks3d.csv" in a.files() and f"{a.out}/evaluation.json" in a.files()
+    assert not any("tracks3d" in f for f in b.files())
+    assert f"{b.out}/tracks2d/top.csv" in b.files()
+    # zf3d run: one experiment straight into a folder
+    one = targets({"experiments": str(tmp_path / "exps" / "a"), "results": "r", "outdir": "X"})
+    assert list(one) == ["X"]
+
+
+def test_json_arg_is_stable():
+    assert json_arg({"b": 1, "a": [1, 2]}) == '{"a":[1,2],"b":1}'
+    assert json.loads(json_arg({"x": 1.5})) == {"x": 1.5}
