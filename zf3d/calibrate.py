@@ -776,3 +776,95 @@ def qc_figure(result: CalibrationResult, path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+# -- comparison -------------------------------------------------------------------------------
+COMPARE_COLUMNS = [
+    "camera",
+    "dfx_px",
+    "dfy_px",
+    "dcx_px",
+    "dcy_px",
+    "dfx_pct",
+    "dfy_pct",
+    "dcx_pct",
+    "dcy_pct",
+    "ddist_max",
+    "rot_deg",
+    "center_mm",
+]
+
+
+def _relative_poses(group: CameraGroup) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each camera's (R, centre) in the frame of the group's first camera (mm)."""
+    R0, t0 = group.cameras[0].R, group.cameras[0].t
+    out = {}
+    for c in group.cameras:
+        R = c.R @ R0.T  # first-camera frame -> camera c
+        t = c.t - R @ t0
+        out[c.name] = (R, -R.T @ t)
+    return out
+
+
+def compare(a: CameraGroup, b: CameraGroup) -> pd.DataFrame:
+    """Intrinsics and relative-pose differences between two calibrations of the same rig.
+
+    Both groups are first expressed relative to their own first camera, so calibrations in
+    different world frames compare; their first cameras must be the same view for the pose
+    columns to be meaningful (the first camera itself then shows 0).
+
+    Parameters
+    ----------
+    a, b : CameraGroup
+        Two calibrations; cameras are matched by name (those in only one are left out).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per shared camera, in ``a``'s order: ``camera``; ``dfx_px``, ``dfy_px``,
+        ``dcx_px``, ``dcy_px`` (``b - a``, px) and the same in % of ``a``'s value
+        (``dfx_pct``, ...); ``ddist_max`` (largest absolute difference of the distortion
+        coefficients, the shorter vector padded with zeros); ``rot_deg`` (angle of the
+        rotation between the two relative orientations, deg); ``center_mm`` (distance
+        between the two relative optical centres, mm).
+
+    Raises
+    ------
+    Zf3dError
+        When the groups share no camera name.
+    """
+    shared = [n for n in a.names if n in b.names]
+    if not shared:
+        raise Zf3dError(
+            f"compare: the calibrations share no camera name ({a.names} vs {b.names}); "
+            "name the views alike"
+        )
+    if a.names[0] != b.names[0]:
+        log.warning(
+            "compare: first cameras differ (%s vs %s); relative poses are not comparable",
+            a.names[0],
+            b.names[0],
+        )
+    pa, pb = _relative_poses(a), _relative_poses(b)
+    rows = []
+    for name in shared:
+        ca, cb = a[name], b[name]
+        ia = np.array([ca.K[0, 0], ca.K[1, 1], ca.K[0, 2], ca.K[1, 2]])
+        ib = np.array([cb.K[0, 0], cb.K[1, 1], cb.K[0, 2], cb.K[1, 2]])
+        diff = ib - ia
+        pct = 100.0 * diff / np.where(np.abs(ia) > 0, ia, np.nan)
+        n = max(len(ca.dist), len(cb.dist))
+        da = np.pad(ca.dist, (0, n - len(ca.dist)))
+        db = np.pad(cb.dist, (0, n - len(cb.dist)))
+        (Ra, Ca), (Rb, Cb) = pa[name], pb[name]
+        rows.append(
+            [
+                name,
+                *diff.tolist(),
+                *pct.tolist(),
+                float(np.max(np.abs(db - da))) if n else 0.0,
+                _rot_angle_deg(Rb @ Ra.T),
+                float(np.linalg.norm(Cb - Ca)),
+            ]
+        )
+    return pd.DataFrame(rows, columns=COMPARE_COLUMNS)

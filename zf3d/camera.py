@@ -6,16 +6,22 @@ Conventions (shared by every stage):
   ``R @ X + t`` (OpenCV axes: x right, y down, z forward).
 - Pixels are distorted image coordinates in px, origin at the centre of the top-left pixel.
 - Missing values are NaN, never dropped rows, so array shapes stay fixed.
+- A camera may look into the water through a flat :class:`~zf3d.refraction.Interface`
+  (``Camera.interface``); :meth:`Camera.project` and :meth:`Camera.rays` then follow the
+  refracted light path, and ray origins lie on the interface instead of the optical centre.
+  Everything built on rays (:meth:`CameraGroup.rays`, :func:`triangulate_rays`,
+  :func:`ray_distance`) is refraction-aware; :meth:`CameraGroup.triangulate` (DLT) is not.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from zf3d.errors import Zf3dError
+from zf3d.refraction import Interface, backproject_refracted, project_refracted
 
 
 def _as_points(points: np.ndarray, dim: int, what: str) -> np.ndarray:
@@ -45,6 +51,9 @@ class Camera:
         World-to-camera translation, mm.
     image_size : tuple of int
         ``(width, height)`` in px.
+    interface : Interface, optional
+        Flat refracting interface (world frame) between the camera and the water; None for
+        a plain pinhole camera.
     """
 
     name: str
@@ -53,6 +62,7 @@ class Camera:
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     t: np.ndarray = field(default_factory=lambda: np.zeros(3))
     image_size: tuple[int, int] = (0, 0)
+    interface: Interface | None = None
 
     def __post_init__(self) -> None:
         self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -60,6 +70,8 @@ class Camera:
         self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
         self.t = np.asarray(self.t, dtype=np.float64).ravel()
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
+        if isinstance(self.interface, dict):
+            self.interface = Interface.from_dict(self.interface, f"camera {self.name}: interface")
 
     # -- geometry -------------------------------------------------------------------------
     @property
@@ -77,19 +89,30 @@ class Camera:
         pts = _as_points(points, 3, f"camera {self.name}: points")
         return pts @ self.R.T + self.t
 
+    def pinhole(self) -> Camera:
+        """This camera without its interface (a copy; arrays are shared)."""
+        return replace(self, interface=None)
+
     def project(self, points: np.ndarray) -> np.ndarray:
-        """Project world points to distorted pixels.
+        """Project world points to distorted pixels (through the interface when set).
 
         Parameters
         ----------
         points : ndarray, shape (n, 3)
-            World points, mm. NaN rows give NaN pixels.
+            World points, mm (in water when an interface is set). NaN rows give NaN pixels.
 
         Returns
         -------
         ndarray, shape (n, 2)
             Pixels, px. Points behind the camera give NaN.
         """
+        if self.interface is not None:
+            pts = _as_points(points, 3, f"camera {self.name}: points")
+            return project_refracted(self, pts)
+        return self.project_pinhole(points)
+
+    def project_pinhole(self, points: np.ndarray) -> np.ndarray:
+        """Project world points (n, 3) mm to pixels (n, 2) px ignoring any interface."""
         pts = _as_points(points, 3, f"camera {self.name}: points")
         out = np.full((len(pts), 2), np.nan)
         cam = self.to_camera(pts)
@@ -116,7 +139,7 @@ class Camera:
         return out
 
     def rays(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Back-project pixels to world rays.
+        """Back-project pixels to world rays (in water when an interface is set).
 
         Parameters
         ----------
@@ -126,10 +149,18 @@ class Camera:
         Returns
         -------
         origins : ndarray, shape (n, 3)
-            Ray origins (the optical centre), mm.
+            Ray origins, mm: the optical centre, or with an interface the point where the
+            ray enters the water (NaN when the ray misses the interface).
         directions : ndarray, shape (n, 3)
-            Unit ray directions in the world frame.
+            Unit ray directions in the world frame (after refraction).
         """
+        if self.interface is not None:
+            return backproject_refracted(self, pixels)
+        return self.rays_pinhole(pixels)
+
+    def rays_pinhole(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pinhole rays of pixels (n, 2) px, ignoring any interface: origins at the optical
+        centre (n, 3) mm, unit directions (n, 3)."""
         norm = self.undistort(pixels)
         d_cam = np.column_stack([norm, np.ones(len(norm))])
         d = d_cam @ self.R  # R.T @ d for each row
@@ -140,13 +171,16 @@ class Camera:
     # -- serialisation --------------------------------------------------------------------
     def to_dict(self) -> dict:
         """Plain-Python description (lists, floats) for YAML / JSON."""
-        return {
+        d = {
             "image_size": [int(v) for v in self.image_size],
             "K": np.round(self.K, 9).tolist(),
             "dist": np.round(self.dist, 12).tolist(),
             "R": np.round(self.R, 12).tolist(),
             "t": np.round(self.t, 9).tolist(),
         }
+        if self.interface is not None:
+            d["interface"] = self.interface.to_dict()
+        return d
 
     @classmethod
     def from_dict(cls, name: str, d: dict) -> Camera:
@@ -159,6 +193,7 @@ class Camera:
                 R=d.get("R", np.eye(3)),
                 t=d.get("t", np.zeros(3)),
                 image_size=tuple(d.get("image_size", (0, 0))),
+                interface=d.get("interface"),
             )
         except (KeyError, ValueError, TypeError) as exc:
             raise Zf3dError(f"camera {name}: invalid description ({exc})") from exc
@@ -288,6 +323,38 @@ class CameraGroup:
         """The group restricted to ``names``, in that order."""
         return CameraGroup([self[n] for n in names], world=self.world, metadata=self.metadata)
 
+    def pinhole(self) -> CameraGroup:
+        """The group with every camera's interface removed."""
+        return CameraGroup([c.pinhole() for c in self.cameras], self.world, self.metadata)
+
+    def with_interfaces(self, interfaces: dict, where: str = "interfaces") -> CameraGroup:
+        """A copy whose cameras get the interfaces of ``interfaces``.
+
+        Parameters
+        ----------
+        interfaces : dict
+            ``{view: Interface or dict}`` (the ``interfaces`` entry of ``experiment.yaml``:
+            ``point``, ``normal`` (world frame, mm), ``n_outer``, ``n_inner``, ``glass_mm``,
+            ``n_glass``); views not listed keep their own.
+        where : str
+            Name of the source, for error messages (e.g. the experiment.yaml path).
+        """
+        unknown = sorted(set(interfaces) - set(self.names))
+        if unknown:
+            raise Zf3dError(
+                f"{where}: interfaces for unknown view(s) {unknown}; the views are {self.names}"
+            )
+        cams = []
+        for c in self.cameras:
+            spec = interfaces.get(c.name)
+            if spec is None:
+                cams.append(replace(c))
+                continue
+            if not isinstance(spec, Interface):
+                spec = Interface.from_dict(spec, f"{where}: {c.name}")
+            cams.append(replace(c, interface=spec))
+        return CameraGroup(cams, self.world, self.metadata)
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) mm to pixels (n_cams, n, 2) px."""
         return np.stack([c.project(points) for c in self.cameras])
@@ -301,7 +368,10 @@ class CameraGroup:
         return np.stack([r[0] for r in res]), np.stack([r[1] for r in res])
 
     def triangulate(self, pixels: np.ndarray) -> np.ndarray:
-        """Linear (DLT) triangulation in normalised coordinates.
+        """Linear (DLT) triangulation in normalised coordinates (pinhole model).
+
+        Interfaces are ignored: for refracting cameras use :meth:`rays` and
+        :func:`triangulate_rays`.
 
         Parameters
         ----------

@@ -8,11 +8,15 @@ Layout (version 1)::
     cameras:
       top:   {image_size: [w, h], K: 3x3, dist: [k1, k2, p1, p2, k3, ...], R: 3x3, t: [3],
               rms_px: 0.21, n_images: 18}
-      front: {...}
+      front: {...,             # optional flat refracting interface (world frame, mm):
+              interface: {point: [0, 290, 0], normal: [0, 1, 0], n_outer: 1.0, n_inner: 1.333,
+                          glass_mm: 0, n_glass: 1.49}}   # glass_mm, n_glass only when > 0
     stereo: {rms_px: 0.3, pairs: {...}}
     metadata: {...}
 
 ``R`` and ``t`` map world points (mm) into the camera frame: ``x_cam = R @ X + t``.
+A camera with an ``interface`` projects and back-projects through it
+(:mod:`zf3d.refraction`); files without one read as before (still version 1).
 """
 
 from __future__ import annotations
