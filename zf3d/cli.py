@@ -16,7 +16,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 from zf3d import __version__
@@ -103,34 +102,56 @@ def cmd_synth(a) -> None:
 
 
 def cmd_calibrate(a) -> None:
-    from zf3d.io.calibration import read_calibration, write_calibration
+    from zf3d import calibrate
+    from zf3d.io.calibration import write_calibration
     from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import write_table
 
     exp = load_experiment(a.experiment)
     out = Path(a.out)
     given = exp.root / "calibration.yaml"
+    result = None
     if given.is_file():
-        group = read_calibration(given)
-        group = group.subset(exp.views)
-        write_calibration(group, out / "calibration.yaml", extra={"source": str(given)})
+        group = _read_any_calibration(given).subset(exp.views)
+        extra = {"source": str(given)}
+        log.info("calibration taken from %s", given)
+    else:
+        result = calibrate.calibrate(exp, _params(a.params))
+        group, extra = result.group, result.extra
+        for name, info in extra.get("cameras", {}).items():
+            log.info(
+                "camera %s: RMS %.3f px over %s images", name, info["rms_px"], info["n_images"]
+            )
+        if "stereo" in extra:
+            log.info("stereo RMS %.3f px", extra["stereo"]["rms_px"])
+    group = group.with_interfaces(
+        exp.config.get("interfaces") or {}, str(exp.root / "experiment.yaml")
+    )
+    if a.compare:
+        table = calibrate.compare(group, _read_any_calibration(Path(a.compare)))
+        log.info("difference to %s:\n%s", a.compare, table.round(3).to_string(index=False))
+        write_table(table, out / "calibration_compare.csv")
+    if result is not None:
+        calibrate.qc_figure(result, out / "calibration_qc.png")
+    else:
         _placeholder_qc(out / "calibration_qc.png", f"calibration taken from {given}")
-        log.info("calibration copied from %s", given)
-        return
-    from zf3d import calibrate
-
-    result = calibrate.calibrate(exp, _params(a.params))
-    write_calibration(result.group, out / "calibration.yaml", extra=result.extra)
-    calibrate.qc_figure(result, out / "calibration_qc.png")
-    for name, info in result.extra.get("cameras", {}).items():
-        log.info(
-            "camera %s: RMS %.3f px over %s images",
-            name,
-            info.get("rms_px", np.nan),
-            info.get("n_images"),
-        )
-    if "stereo" in result.extra:
-        log.info("stereo RMS %.3f px", result.extra["stereo"].get("rms_px", np.nan))
+    write_calibration(group, out / "calibration.yaml", extra=extra)
     log.info("wrote %s", out / "calibration.yaml")
+
+
+def _read_any_calibration(path: Path):
+    """A calibration in any format zf3d reads: calibration.yaml, anipose .toml, 3D-ZeF folder."""
+    if path.is_dir():
+        from zf3d.io.zef import read_zef_calibration
+
+        return read_zef_calibration(path)
+    if path.suffix == ".toml":
+        from zf3d.io.anipose import read_anipose_toml
+
+        return read_anipose_toml(path)
+    from zf3d.io.calibration import read_calibration
+
+    return read_calibration(path)
 
 
 def _placeholder_qc(path: Path, text: str) -> None:
@@ -397,6 +418,12 @@ def build_parser() -> argparse.ArgumentParser:
     ]:
         p = stage(name, func, help_)
         p.add_argument("--params", help="the stage's config section, as JSON or a YAML file")
+        if name == "calibrate":
+            p.add_argument(
+                "--compare",
+                help="report the intrinsics and pose difference to this calibration (calibration"
+                ".yaml, anipose .toml or a 3D-ZeF folder) -> OUT/calibration_compare.csv",
+            )
 
     p = stage(
         "track2d", cmd_track2d, "track one view with the particle filter -> OUT/tracks2d/VIEW.csv"

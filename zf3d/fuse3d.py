@@ -126,7 +126,9 @@ def weighted_points(
     sig_px = np.where(merged, params["sigma_merged_px"], params["sigma_isolated_px"])
     o, d = group.rays(pix)
     first = closest_point_to_rays(o, d)
-    depth = np.einsum("rni,rni->rn", first[None] - o, d)
+    # Distance from the optical centre (a refracted ray starts at the interface instead).
+    centres = np.stack([c.center for c in group.cameras])
+    depth = np.linalg.norm(first[None] - centres[:, None, :], axis=-1)
     focal = np.array([c.K[0, 0] for c in group.cameras])[:, None]
     pts, cov = triangulate_rays(o, d, sig_px * np.maximum(depth, 1.0) / focal)
     return pts, cov, group.reprojection_error(pts, pix)
@@ -175,10 +177,11 @@ def _ray_measurement(
     """
     o, d = cam.rays(px[None])
     o, d = o[0], d[0]
-    depth = max(float((pred - o) @ d), 1.0)
+    along = max(float((pred - o) @ d), 0.0)
+    depth = max(float(np.linalg.norm(pred - cam.center)), 1.0)
     sig = (p["sigma_merged_px"] if merged else p["sigma_isolated_px"]) * depth / cam.K[0, 0]
     dd = np.outer(d, d)
-    return o + depth * d, sig**2 * (np.eye(3) - dd) + SINGLE_VIEW_ALONG_MM**2 * dd
+    return o + along * d, sig**2 * (np.eye(3) - dd) + SINGLE_VIEW_ALONG_MM**2 * dd
 
 
 class _Kalman:
