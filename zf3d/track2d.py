@@ -68,9 +68,13 @@ SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged 
 MAX_BACKWARD_FRAMES = 300  # frames before initialisation kept (as masks) for the backward pass
 SPLIT_BLEND = 0.5  # merged fish: estimate = blend of particle mean and its split-pixel centroid
 JOINT_ROUNDS = 3  # coordinate-ascent rounds of the joint likelihood in a merged blob
-JOINT_OVERLAP = 0.3  # value of a blob point already inside another fish's ellipse (soft exclusion)
-JOINT_OUTSIDE = 0.5  # cost of an ellipse point off the blob
-JOINT_SHARPNESS = 20.0  # particle weight = exp(JOINT_SHARPNESS * joint score)
+JOINT_OVERLAP = 0.6  # value of a blob point already inside another fish's ellipse (soft exclusion)
+JOINT_OUTSIDE = 0.0  # cost of an ellipse point off the blob
+JOINT_SHARPNESS = 10.0  # merged fish: particle weight = exp(JOINT_SHARPNESS * joint score)
+JOINT_RESAMPLE_POWER = 0.3  # merged fish resample on weight**power (keeps the cloud wide)
+JOINT_STAGES = 2  # annealing stages: redraw particles around the fit and score again
+ANNEAL_PX = 1.5  # position jitter of a redrawn particle, px
+ANNEAL_DEG = 6.0  # orientation jitter of a redrawn particle, deg
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -487,7 +491,11 @@ def split_blob(
 
 
 def ellipse_cover(
-    pts: np.ndarray, centres: np.ndarray, major: np.ndarray, minor: np.ndarray, angle_deg: np.ndarray
+    pts: np.ndarray,
+    centres: np.ndarray,
+    major: np.ndarray,
+    minor: np.ndarray,
+    angle_deg: np.ndarray,
 ) -> np.ndarray:
     """How many of the given ellipses contain each point.
 
@@ -575,7 +583,9 @@ def joint_weights(
             wi /= wi.sum()
             w[i] = wi
             c[i] = wi @ pos[i]
-            ax[i] = 0.5 * np.degrees(np.arctan2(wi @ sin2[i], wi @ cos2[i]))
+            # axial mean, in the particles' own head / tail convention
+            mean_axis = 0.5 * np.degrees(np.arctan2(wi @ sin2[i], wi @ cos2[i]))
+            ax[i] = head_direction(np.array([mean_axis]), delta[i, wi.argmax()][None])[0]
     return w, c, ax
 
 
@@ -663,6 +673,7 @@ class ParticleTracker:
         est = np.stack([xs, ys], axis=-1)
         self.a = np.asarray(a, float)
         self.b = np.asarray(b, float)
+        self.a_last, self.b_last = self.a.copy(), self.b.copy()
         self.n_obs = single[np.repeat(np.flatnonzero(count), count[count > 0])].astype(float)
         self.head = wrap180(np.asarray(ang, float))
         self.pos_hist = np.repeat(est[:, None, :], self.HIST, axis=1)  # (n, H, 2), [0] newest
@@ -763,21 +774,39 @@ class ParticleTracker:
                 fish = np.flatnonzero((assigned == k) & ~coasting)
                 if fish.size < 2:
                     continue
-                wj, cj, aj = joint_weights(
-                    self.pos[fish],
-                    self.delta[fish],
-                    pts[fish],
-                    plab[fish] == k + 1,
-                    self.a[fish],
-                    self.b[fish],
-                    est[fish],
-                    axis[fish],
-                    JOINT_ROUNDS,
-                    JOINT_OVERLAP,
-                    JOINT_OUTSIDE,
-                    JOINT_SHARPNESS,
-                )
-                w[fish], est[fish], axis[fish] = wj, cj, aj
+                fpos, fdel, fpts = self.pos[fish], self.delta[fish], pts[fish]
+                # the fish's last observed shape (foreshortening changes slowly)
+                fa, fb = self.a_last[fish], self.b_last[fish]
+                on = plab[fish] == k + 1
+                cj, aj = est[fish], axis[fish]
+                for stage in range(JOINT_STAGES):
+                    if stage:
+                        # annealing: redraw the particles around the stage's fit, score again
+                        idx = systematic_resample(wj, rng)
+                        fpos = np.take_along_axis(fpos, idx[..., None], axis=1)
+                        fdel = np.take_along_axis(fdel, idx, axis=1)
+                        fpos = fpos + ANNEAL_PX * rng.standard_normal(fpos.shape)
+                        fdel = wrap180(fdel + ANNEAL_DEG * rng.standard_normal(fdel.shape))
+                        fpts = ellipse_points(fpos, fa[:, None], fb[:, None], fdel, self.unit)
+                        on = lookup_labels(labels, fpts) == k + 1
+                    wj, cj, aj = joint_weights(
+                        fpos,
+                        fdel,
+                        fpts,
+                        on,
+                        fa,
+                        fb,
+                        cj,
+                        aj,
+                        JOINT_ROUNDS,
+                        JOINT_OVERLAP,
+                        JOINT_OUTSIDE,
+                        JOINT_SHARPNESS,
+                    )
+                self.pos[fish], self.delta[fish] = fpos, fdel
+                est[fish], axis[fish] = cj, aj
+                wt = wj**JOINT_RESAMPLE_POWER + 1e-300
+                w[fish] = wt / wt.sum(axis=1, keepdims=True)
                 if SPLIT_BLEND > 0:
                     sel = lv == k + 1
                     fx, fy = xs[sel].astype(float), ys[sel].astype(float)
@@ -809,6 +838,7 @@ class ParticleTracker:
             idx = np.flatnonzero(isolated)[single]
             if idx.size:
                 self.n_obs[idx] += 1
+                self.a_last[idx], self.b_last[idx] = major[idx], minor[idx]
                 r = 1.0 / self.n_obs[idx]
                 self.a[idx] += r * (major[idx] - self.a[idx])
                 self.b[idx] += r * (minor[idx] - self.b[idx])
