@@ -15,8 +15,13 @@ The method, per frame:
    :func:`scipy.optimize.linear_sum_assignment`, which is the best of the paper's ``m!``
    linking hypotheses (see :func:`hypotheses_bruteforce`).
 4. **Update**: a fish alone in its blob snaps to the blob's centroid and PCA ellipse and
-   updates its mean length / width; fish sharing a blob take the weighted particle mean;
-   particles are resampled (systematic).
+   updates its mean length / width. Fish sharing a blob are weighed jointly
+   (:func:`joint_weights`): a particle's ellipse scores the blob points that the other fish's
+   current ellipses do not already explain (soft exclusion), the fish are refitted in turn
+   for a few coordinate-ascent rounds, and the particles are redrawn around the fit and
+   scored again (annealing); the estimate blends the weighted particle mean with the
+   centroid of the blob pixels nearest the fish's ellipse. Particles are resampled
+   (systematic).
 
 Units: positions and lengths in px (x along columns, y down the rows), angles in deg in the
 image frame, time in frames. ``major``/``minor`` are full axis lengths.
@@ -779,6 +784,7 @@ class ParticleTracker:
                 fa, fb = self.a_last[fish], self.b_last[fish]
                 on = plab[fish] == k + 1
                 cj, aj = est[fish], axis[fish]
+                wj = np.full(fdel.shape, 1.0 / fdel.shape[1])
                 for stage in range(JOINT_STAGES):
                     if stage:
                         # annealing: redraw the particles around the stage's fit, score again

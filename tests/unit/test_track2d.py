@@ -14,9 +14,11 @@ from zf3d.track2d import (
     OUTPUT_COLUMNS,
     assign_blobs,
     blob_scores,
+    ellipse_cover,
     ellipse_points,
     head_direction,
     hypotheses_bruteforce,
+    joint_weights,
     lookup_labels,
     params_with_defaults,
     predict,
@@ -188,6 +190,36 @@ def test_split_blob_two_fish():
     ys = np.zeros_like(xs)
     owner = split_blob(xs, ys, np.array([[8.0, 0.0], [42.0, 0.0]]), [20, 20], [4, 4], [0, 0])
     assert owner.tolist() == [0] * 20 + [1] * 20
+
+
+def test_ellipse_cover_counts():
+    pts = np.array([[0.0, 0.0], [9.0, 0.0], [0.0, 3.0], [30.0, 0.0]])
+    c = np.array([[0.0, 0.0], [5.0, 0.0]])
+    got = ellipse_cover(pts, c, np.array([20.0, 20.0]), np.array([4.0, 4.0]), np.array([0, 0]))
+    assert got.tolist() == [2, 2, 0, 0]
+
+
+def test_joint_weights_spread_fish_over_merged_blob():
+    # two fish side by side (x = 40 and 60) form one blob; both filters start in between
+    labels = np.zeros((60, 100), np.int32)
+    for cx in (40, 60):
+        cv2.ellipse(labels, ((cx, 30), (24.0, 8.0), 90.0), 1, -1)
+    rng = np.random.default_rng(1)
+    pos = np.array([[45.0, 30.0], [55.0, 30.0]])[:, None, :] + rng.normal(0, 6, (2, 400, 2))
+    delta = np.full((2, 400), 90.0) + rng.normal(0, 5, (2, 400))
+    a, b = np.array([24.0, 24.0]), np.array([8.0, 8.0])
+    pts = ellipse_points(pos, a[:, None], b[:, None], delta, unit_disc_points())
+    on = lookup_labels(labels, pts) == 1
+    start = np.array([[48.0, 30.0], [52.0, 30.0]])
+    w, c, ax = joint_weights(pos, delta, pts, on, a, b, start, np.array([90.0, 90.0]))
+    assert w.shape == (2, 400) and np.allclose(w.sum(axis=1), 1.0)
+    # each fish settles on its own half instead of both taking the middle
+    assert np.abs(c[:, 0] - [40.0, 60.0]).max() < 2.5
+    assert np.abs(c[:, 1] - 30.0).max() < 2.5
+    assert np.abs(wrap180(2 * (ax - 90.0))).max() < 20.0
+    # without the exclusion (overlap value 1) the two fits are not pushed apart as well
+    _, c1, _ = joint_weights(pos, delta, pts, on, a, b, start, np.array([90.0, 90.0]), overlap=1.0)
+    assert c[1, 0] - c[0, 0] > c1[1, 0] - c1[0, 0]
 
 
 # ----------------------------------------------------------------------------- resampling
