@@ -62,7 +62,7 @@ properties:
       max_speed_mm_s: {type: number, exclusiveMinimum: 0, default: 200.0, description: "Velocity prior of a new track, mm/s."}
       max_gap_frames: {type: integer, minimum: 0, default: 15, description: Frames without a measurement after which a track is lost and may restart elsewhere.}
       sigma_isolated_px: {type: number, exclusiveMinimum: 0, default: 0.7, description: "2D position uncertainty of a fish alone in its blob, px."}
-      sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 8.0, description: "2D position uncertainty of a fish sharing a blob, px."}
+      sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "2D position uncertainty of a fish sharing a blob, px."}
       smoother:
         type: object
         default: {}

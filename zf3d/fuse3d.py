@@ -40,7 +40,7 @@ DEFAULTS = {
     "single_view": False,
     "max_speed_mm_s": 200.0,
     "sigma_isolated_px": 0.7,
-    "sigma_merged_px": 8.0,
+    "sigma_merged_px": 12.0,
     "smoother": {
         "enabled": True,
         "measurement_sigma_mm": 1.0,
