@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import yaml
 
 from zf3d import __version__
@@ -275,7 +276,7 @@ def cmd_export(a) -> None:
             parts.append(summarize(t, n_frames, fps, ["x", "y"]).assign(view=v))
         tracks = read_table(out / "tracks2d" / f"{exp.views[0]}.csv", TRACKS2D_COLUMNS)
         dims, unit = ["x", "y"], "px"
-        summary = parts[0] if len(parts) == 1 else __import__("pandas").concat(parts)
+        summary = pd.concat(parts, ignore_index=True)
     write_table(summary, out / "summary.csv")
     trajectory_figure(
         tracks, out / "trajectories.png", dims, unit, dpi=int(p.get("figure_dpi", 110))

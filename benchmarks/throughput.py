@@ -1,0 +1,141 @@
+"""Throughput of zf3d's 2D tracker against the decoding floor, on the same videos, in one run.
+
+Prints a table: decode-only frames/s (OpenCV, to grey), track2d frames/s (background
+sampling included), their ratio, and the peak resident memory of each measurement (each
+runs in its own process so the peaks do not mix). Also the GTSAM smoothing time per 1000
+frames per fish.
+
+Usage::
+
+    python benchmarks/throughput.py [--frames 300] [--skip-synth] [--out benchmarks/results.md]
+
+Videos: synthetic 1280 x 1024 top views with 5 and 10 fish (generated into a temporary
+folder), and, when ../shared/data is present, fish100/sampleVideo.mp4 (~100 fish) and
+idtracker/test_A.avi (8 fish).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+
+DECODE = """
+import json, resource, sys, time
+from zf3d.io.video import FrameSource
+src = FrameSource(sys.argv[1]); n = 0; t0 = time.perf_counter()
+for frame in src:
+    n += 1
+dt = time.perf_counter() - t0
+print(json.dumps({"fps": n / dt, "frames": n, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+TRACK = """
+import json, logging, resource, sys, time
+from zf3d.io.video import FrameSource
+from zf3d.track2d import track_source
+logging.disable(logging.INFO)
+src = FrameSource(sys.argv[1]); t0 = time.perf_counter()
+df = track_source(src, int(sys.argv[2]), {})
+dt = time.perf_counter() - t0
+print(json.dumps({"fps": src.n_frames / dt, "frames": src.n_frames, "ids": int(df["id"].nunique()),
+                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+SMOOTH = """
+import json, time
+import numpy as np
+from zf3d.smooth import smooth_track
+rng = np.random.default_rng(0); n = 1000
+t = np.arange(n) / 30.0
+truth = np.column_stack([60 * np.sin(t), 40 * np.cos(0.7 * t), 550 + 10 * t])
+meas = truth + rng.normal(0, 1.0, truth.shape)
+t0 = time.perf_counter(); smooth_track(meas, 30.0); dt = time.perf_counter() - t0
+print(json.dumps({"s_per_1000_frames_per_fish": dt}))
+"""
+
+
+def _run(code: str, *args: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300, help="frames per synthetic video")
+    ap.add_argument("--skip-synth", action="store_true")
+    ap.add_argument("--out", help="also write the table (Markdown) to this file")
+    a = ap.parse_args()
+    sys.path.insert(0, str(REPO))
+    from zf3d.synth import make_experiment
+
+    videos = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        if not a.skip_synth:
+            for n in (5, 10):
+                exp = make_experiment(
+                    tmp / f"s{n}",
+                    fish=n,
+                    frames=a.frames,
+                    mono=True,
+                    seed=n,
+                    image_size=(1280, 1024),
+                    n_boards=0,
+                )
+                videos.append((f"synthetic {n} fish 1280x1024", exp / "videos" / "top.mp4", n))
+        for name, rel, n in [
+            ("fish100 sampleVideo 1024x1024", "fish100/sampleVideo.mp4", 100),
+            ("idtracker test_A 1160x938", "idtracker/test_A.avi", 8),
+        ]:
+            if (DATA / rel).is_file():
+                videos.append((name, DATA / rel, n))
+        rows = []
+        for name, path, n in videos:
+            dec = _run(DECODE, path)
+            trk = _run(TRACK, path, n)
+            rows.append(
+                (
+                    name,
+                    dec["frames"],
+                    dec["fps"],
+                    trk["fps"],
+                    trk["fps"] / dec["fps"],
+                    dec["peak_mb"],
+                    trk["peak_mb"],
+                    trk["ids"],
+                    n,
+                )
+            )
+        sm = _run(SMOOTH)
+    lines = [
+        f"zf3d throughput, {time.strftime('%Y-%m-%d')}, {sys.platform}, python {sys.version.split()[0]}",
+        "",
+        "| video | frames | decode fps | track2d fps | ratio | decode peak MB | track2d peak MB | ids / fish |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]:.1f} | {r[4]:.2f} | {r[5]:.0f} | {r[6]:.0f} | {r[7]} / {r[8]} |"
+        )
+    lines += [
+        "",
+        f"GTSAM smoothing: {sm['s_per_1000_frames_per_fish']:.3f} s per 1000 frames per fish",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    if a.out:
+        Path(a.out).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
