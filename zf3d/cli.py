@@ -125,6 +125,22 @@ def cmd_calibrate(a) -> None:
             )
         if "stereo" in extra:
             log.info("stereo RMS %.3f px", extra["stereo"]["rms_px"])
+        # World frame from experiment.yaml (before the interfaces, which are given in it).
+        from zf3d.world import apply_world
+
+        group, info = apply_world(
+            group,
+            exp.config.get("world"),
+            exp.root / "calib",
+            exp.board(),
+            str(exp.root / "experiment.yaml"),
+        )
+        if info:
+            group.metadata = {**group.metadata, "world": info}  # kept by read_calibration
+            result.group = group
+            log.info(
+                "world frame %s: mean residuals %s px", info["frame"], info["mean_residual_px"]
+            )
     group = group.with_interfaces(
         exp.config.get("interfaces") or {}, str(exp.root / "experiment.yaml")
     )
@@ -254,8 +270,8 @@ def cmd_fuse3d(a) -> None:
 
 
 def cmd_export(a) -> None:
-    from zf3d.export import summarize, trajectory_figure
-    from zf3d.io.experiment import load_experiment
+    from zf3d.export import summarize, trajectory_figure, write_exports
+    from zf3d.io.experiment import load_experiment, load_yaml
     from zf3d.io.tables import TRACKS2D_COLUMNS, TRACKS3D_COLUMNS, read_table, write_table
     from zf3d.io.video import FrameSource
 
@@ -265,6 +281,23 @@ def cmd_export(a) -> None:
     sources = [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)]
     fps = _fps(exp, sources)
     n_frames = max((s.n_frames for s in sources), default=0)
+    kinds = (["tracks3d"] if exp.stereo else []) + [f"tracks2d/{v}" for v in exp.views]
+    what = a.what or "all"
+    if what not in ("all", "summary", *kinds):
+        raise Zf3dError(f"--what {what!r}: expected all, summary or one of {', '.join(kinds)}")
+
+    # Analysis-ready exports (Parquet, kinematics, movement netCDF) of each track table.
+    for kind in kinds if what == "all" else [k for k in kinds if k == what]:
+        cols = TRACKS3D_COLUMNS if kind == "tracks3d" else TRACKS2D_COLUMNS
+        tracks = read_table(out / f"{kind}.csv", cols)
+        meta_path = out / f"{kind}.meta.yaml"
+        meta = load_yaml(meta_path) if meta_path.is_file() else {"views": [kind.split("/")[-1]]}
+        files = write_exports(tracks, out, kind, fps, meta, n_frames=n_frames)
+        log.info("%s: wrote %s", kind, ", ".join(f.name for f in files))
+    if what not in ("all", "summary"):
+        return
+
+    # Per-experiment summary and figure, from the final tracks.
     if exp.stereo:
         tracks = read_table(out / "tracks3d.csv", TRACKS3D_COLUMNS)
         dims, unit = ["x", "y", "z"], "mm"
@@ -410,7 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
             cmd_calibrate,
             "calibrate the cameras from board images -> OUT/calibration.yaml",
         ),
-        ("export", cmd_export, "summary table and trajectory figure -> OUT/summary.csv"),
+        ("export", cmd_export, "Parquet, kinematics, movement netCDF, summary, figure"),
         (
             "evaluate-experiment",
             cmd_evaluate_experiment,
@@ -419,6 +452,11 @@ def build_parser() -> argparse.ArgumentParser:
     ]:
         p = stage(name, func, help_)
         p.add_argument("--params", help="the stage's config section, as JSON or a YAML file")
+        if name == "export":
+            p.add_argument(
+                "--what",
+                help="only this part: summary, tracks3d or tracks2d/VIEW (default: all)",
+            )
         if name == "calibrate":
             p.add_argument(
                 "--compare",

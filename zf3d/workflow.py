@@ -8,6 +8,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from zf3d.export import export_paths
 from zf3d.io.experiment import Experiment, find_experiments, load_experiment
 
 
@@ -37,10 +38,17 @@ class Target:
             return [f"{self.out}/tracks3d.csv"]
         return [f"{self.out}/tracks2d/{v}.csv" for v in self.exp.views]
 
+    def export_kinds(self) -> list[str]:
+        """Track tables that get Parquet / kinematics / netCDF exports."""
+        views = [f"tracks2d/{v}" for v in self.exp.views]
+        return (["tracks3d"] if self.exp.stereo else []) + views
+
     def files(self) -> list[str]:
         """Every file of the output contract for this experiment."""
         o, e = self.out, self.exp
         files = [f"{o}/tracks2d/{v}.csv" for v in e.views] + [f"{o}/summary.csv"]
+        for kind in self.export_kinds():
+            files += [str(p) for p in export_paths(o, kind).values()]
         if self.calibrate:
             files.append(f"{o}/calibration.yaml")
         if e.stereo:
@@ -92,3 +100,8 @@ def calib_inputs(tgt: Target) -> list[str]:
 
 def exp_dir(tgt: Target) -> str:
     return str(Path(tgt.exp.root))
+
+
+def export_outputs(kind: str) -> list[str]:
+    """Output patterns of the exports of one track table (``{out}`` stays a wildcard)."""
+    return [str(p) for p in export_paths("{out}", kind).values()]

@@ -81,7 +81,13 @@ def test_stereo_output_contract(stereo_run):
         "logs/calibrate.log",
         "logs/track2d_top.log",
         "logs/fuse3d.log",
-        "logs/export.log",
+        "logs/export_summary.log",
+        "logs/export_tracks3d.log",
+        "tracks3d.parquet",
+        "tracks3d.kinematics.csv",
+        "tracks3d.nc",
+        "tracks2d/top.parquet",
+        "tracks2d/front.nc",
     ]:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     t3 = pd.read_csv(out / "tracks3d.csv")

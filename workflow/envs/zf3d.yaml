@@ -17,4 +17,7 @@ dependencies:
       - motmetrics
       - matplotlib
       - tqdm
+      - pyarrow
+      - xarray
+      - h5netcdf
       - -e ../..
