@@ -190,24 +190,25 @@ def _placeholder_qc(path: Path, text: str) -> None:
 def cmd_track2d(a) -> None:
     from zf3d import track2d
     from zf3d.io.experiment import load_experiment
-    from zf3d.io.tables import write_table
+    from zf3d.io.tables import read_table, write_table
     from zf3d.io.video import FrameSource
 
     exp = load_experiment(a.experiment)
     if a.view not in exp.views:
         raise Zf3dError(f"{exp.root / 'experiment.yaml'}: no view {a.view!r} (views: {exp.views})")
     path = exp.video(a.view)
+    out = Path(a.out) / "tracks2d" / f"{a.view}.csv"
     if path is None:
-        raise Zf3dError(
-            f"{exp.detections(a.view)}: tracking external detections is not supported yet "
-            f"(view {a.view!r}); add the video as videos/{a.view}.mp4"
-        )
+        # External detections, not linked in 2D: identities come from the 3D linker.
+        det = read_table(exp.detections(a.view), ["frame", "x", "y"])
+        write_table(track2d.unlinked_detections(det), out)
+        log.info("%s: %d external detections (unlinked, id -1) -> %s", a.view, len(det), out)
+        return
     _check_frame_counts(exp)
     src = FrameSource(path)
     t0 = time.perf_counter()
     tracks = track2d.track_source(src, exp.fish, _params(a.params))
     dt = time.perf_counter() - t0
-    out = Path(a.out) / "tracks2d" / f"{a.view}.csv"
     write_table(tracks, out)
     log.info(
         "%s: %d frames, %d fish, %.1f frames/s -> %s",
@@ -281,7 +282,15 @@ def cmd_export(a) -> None:
     sources = [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)]
     fps = _fps(exp, sources)
     n_frames = max((s.n_frames for s in sources), default=0)
-    kinds = (["tracks3d"] if exp.stereo else []) + [f"tracks2d/{v}" for v in exp.views]
+    kinds = (["tracks3d"] if exp.stereo else []) + [
+        f"tracks2d/{v}"
+        for v in exp.views
+        if exp.video(v) is not None  # linked in 2D
+    ]
+    if not n_frames:  # detections only: the recording spans the frames of the detections
+        n_frames = 1 + max(
+            int(read_table(exp.detections(v), ["frame"])["frame"].max()) for v in exp.views
+        )
     what = a.what or "all"
     if what not in ("all", "summary", *kinds):
         raise Zf3dError(f"--what {what!r}: expected all, summary or one of {', '.join(kinds)}")
@@ -369,6 +378,13 @@ def cmd_evaluate_experiment(a) -> None:
                 "%s (threshold %.1f px):\n%s", v, report[v]["threshold"], format_table(report[v])
             )
     _write_json(report, out / "evaluation.json")
+
+
+def cmd_import_3dzef(a) -> None:
+    from zf3d.io.zef import import_sequence
+
+    out = import_sequence(a.sequence, a.out_experiment, n_water=a.n_water)
+    log.info("experiment written to %s; run: zf3d run %s --out RESULTS", out, out)
 
 
 def cmd_run(a) -> None:
@@ -496,6 +512,17 @@ def build_parser() -> argparse.ArgumentParser:
         default="all",
         help="score all frames or only the truth's",
     )
+
+    p = stage(
+        "import-3dzef",
+        cmd_import_3dzef,
+        "turn a 3D-ZeF sequence (gt.txt + calibrations) into an experiment with detections",
+        exp=False,
+        out=False,
+    )
+    p.add_argument("sequence", help="3D-ZeF sequence folder (gt.txt, camN_*.json)")
+    p.add_argument("out_experiment", help="experiment directory to create")
+    p.add_argument("--n-water", type=float, default=1.33, help="refractive index of the water")
 
     p = stage("run", cmd_run, "every stage for one experiment, through Snakemake")
     p.add_argument("--cores", type=int, default=2)

@@ -82,14 +82,21 @@ class _View:
     """
 
     def __init__(self, tracks: pd.DataFrame, frames: np.ndarray) -> None:
-        self.ids = np.sort(tracks["id"].unique())
-        col = {i: c for c, i in enumerate(self.ids)}
         fpos = {f: r for r, f in enumerate(frames)}
+        rows = tracks[tracks["frame"].isin(fpos)]
+        # Unlinked candidates (id -1, e.g. external detections) take one column per rank
+        # within their frame and carry no 2D identity (``linked`` False).
+        self.linked = bool((rows["id"] >= 0).all())
+        if self.linked:
+            self.ids = np.sort(rows["id"].unique())
+            col = {i: c for c, i in enumerate(self.ids)}
+            c = rows["id"].map(col).to_numpy()
+        else:
+            c = rows.groupby("frame").cumcount().to_numpy()
+            self.ids = np.full(int(c.max()) + 1 if len(c) else 0, -1)
         self.xy = np.full((len(frames), len(self.ids), 2), np.nan)
         self.merged = np.zeros((len(frames), len(self.ids)), bool)
-        rows = tracks[tracks["frame"].isin(fpos)]
         r = rows["frame"].map(fpos).to_numpy()
-        c = rows["id"].map(col).to_numpy()
         self.xy[r, c] = rows[["x", "y"]].to_numpy(float)
         if "n_in_blob" in rows.columns:
             self.merged[r, c] = rows["n_in_blob"].to_numpy() > 1
@@ -301,7 +308,7 @@ def link3d(
                     continue
                 d = np.linalg.norm(group.cameras[v].project(pred)[:, None] - cand[None], axis=-1)
                 same = last_cand[active, v][:, None] == np.arange(len(cand))[None]
-                cost = d - p["continuity_bonus_px"] * same
+                cost = d - p["continuity_bonus_px"] * (same & vw.linked)
                 cost = np.where(np.isfinite(d) & (d <= p["link_gate_px"]), cost, _BIG)
                 r, c = linear_sum_assignment(cost)
                 keep = cost[r, c] < _BIG

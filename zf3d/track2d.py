@@ -989,6 +989,40 @@ def track(
     return df
 
 
+def unlinked_detections(det: pd.DataFrame) -> pd.DataFrame:
+    """External detections as 2D candidates without identities.
+
+    Parameters
+    ----------
+    det : DataFrame
+        ``frame, x, y`` (px) and optionally ``major, minor, angle`` (px, px, deg) and
+        ``occluded`` (1 where the detection stands for overlapping fish).
+
+    Returns
+    -------
+    DataFrame
+        The columns of :func:`track` with ``id = -1`` (not linked in 2D: the 3D linker gives
+        the identities), ``n_in_blob`` 2 for occluded detections else 1, ``coasting`` False.
+    """
+    n = len(det)
+    out = pd.DataFrame(
+        {
+            "frame": det["frame"].to_numpy(np.int64),
+            "id": np.full(n, -1, np.int64),
+            "x": det["x"].to_numpy(float),
+            "y": det["y"].to_numpy(float),
+            "major": det["major"].to_numpy(float) if "major" in det else np.full(n, np.nan),
+            "minor": det["minor"].to_numpy(float) if "minor" in det else np.full(n, np.nan),
+            "angle": det["angle"].to_numpy(float) if "angle" in det else np.full(n, np.nan),
+            "n_in_blob": np.where(det["occluded"] > 0, 2, 1)
+            if "occluded" in det
+            else np.ones(n, int),
+            "coasting": np.zeros(n, bool),
+        }
+    )
+    return out.sort_values("frame", kind="stable").reset_index(drop=True)
+
+
 def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     """Track a :class:`zf3d.io.video.FrameSource`.
 

@@ -39,8 +39,12 @@ class Target:
         return [f"{self.out}/tracks2d/{v}.csv" for v in self.exp.views]
 
     def export_kinds(self) -> list[str]:
-        """Track tables that get Parquet / kinematics / netCDF exports."""
-        views = [f"tracks2d/{v}" for v in self.exp.views]
+        """Track tables that get Parquet / kinematics / netCDF exports.
+
+        Views tracked from external detections have no 2D identities (they are linked in
+        3D), so only views with a video get 2D exports.
+        """
+        views = [f"tracks2d/{v}" for v in self.exp.views if self.exp.video(v) is not None]
         return (["tracks3d"] if self.exp.stereo else []) + views
 
     def files(self) -> list[str]:

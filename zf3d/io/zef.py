@@ -26,6 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 
 from zf3d.camera import Camera, CameraGroup
 from zf3d.errors import Zf3dError
@@ -164,3 +165,115 @@ def read_zef_calibration(
     return CameraGroup(
         cams, world="tank", metadata={"source": "3D-ZeF", "pnp_residuals_px": residuals}
     )
+
+
+GT_VIEWS = {"top": "camT", "front": "camF"}
+
+
+def detections_from_gt(gt: pd.DataFrame, prefix: str) -> pd.DataFrame:
+    """Unlabelled detections of one view from a 3D-ZeF ``gt.txt`` table.
+
+    Parameters
+    ----------
+    gt : DataFrame
+        ``gt.txt`` as read (frames 1-based).
+    prefix : str
+        ``"camT"`` or ``"camF"``.
+
+    Returns
+    -------
+    DataFrame
+        ``frame`` (0-based), ``x, y`` (the head point, px), ``major, minor`` (the bounding box
+        sides, px), ``angle`` (deg: 0 when the box is wider than tall, else 90) and
+        ``occluded`` (the benchmark's flag); rows in frame order, shuffled within a frame
+        so their order says nothing about identity.
+    """
+    cols = [f"{prefix}_{c}" for c in ("x", "y", "width", "height", "occlusion")]
+    d = gt.dropna(subset=cols[:2])
+    w, h = d[cols[2]].to_numpy(float), d[cols[3]].to_numpy(float)
+    out = pd.DataFrame(
+        {
+            "frame": d["frame"].to_numpy(int) - 1,
+            "x": d[cols[0]].to_numpy(float),
+            "y": d[cols[1]].to_numpy(float),
+            "major": np.maximum(w, h),
+            "minor": np.minimum(w, h),
+            "angle": np.where(w >= h, 0.0, 90.0),
+            "occluded": d[cols[4]].fillna(0).to_numpy(int),
+        }
+    )
+    # Sort by position within each frame: the benchmark lists fish by id.
+    return out.sort_values(["frame", "x", "y"], kind="stable").reset_index(drop=True)
+
+
+def import_sequence(seq_dir: str | Path, out: str | Path, n_water: float = 1.33) -> Path:
+    """Turn a 3D-ZeF sequence into a zf3d experiment directory.
+
+    Writes ``experiment.yaml`` (fish from the ids of ``gt.txt``, 60 fps, views top and
+    front), ``calibration.yaml`` (:func:`read_zef_calibration`: tank frame in mm, the water
+    surface and the front glass as refracting planes), ``detections/<view>.csv`` (unlabelled
+    head points, :func:`detections_from_gt`) and ``gt/tracks3d.csv`` (mm, 0-based frames),
+    ``gt/tracks2d/<view>.csv`` (head points). Written to a temporary sibling folder and
+    moved into place, so a failure leaves nothing behind.
+
+    Raises
+    ------
+    Zf3dError
+        ``out`` exists, or the sequence lacks ``gt.txt`` or its calibration files.
+    """
+    import shutil
+    import tempfile
+
+    import yaml
+
+    from zf3d.io.calibration import write_calibration
+
+    seq, out = Path(seq_dir), Path(out)
+    if out.exists():
+        raise Zf3dError(f"{out}: already exists; delete it or pick another folder")
+    gt_path = seq / "gt.txt"
+    if not gt_path.is_file():
+        raise Zf3dError(f"{gt_path}: not found; expected a 3D-ZeF sequence folder with gt.txt")
+    group = read_zef_calibration(seq, n_water=n_water)
+    gt = pd.read_csv(gt_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        fish = int(gt["id"].nunique())
+        exp = {
+            "fish": fish,
+            "fps": 60.0,
+            "views": list(GT_VIEWS),
+            "tank_mm": [290.0, 290.0, 150.0],
+            "notes": f"imported from 3D-ZeF {seq.resolve()}",
+        }
+        (tmp / "experiment.yaml").write_text(yaml.safe_dump(exp, sort_keys=False))
+        write_calibration(group, tmp / "calibration.yaml", extra={"source": str(seq.resolve())})
+        (tmp / "detections").mkdir()
+        (tmp / "gt" / "tracks2d").mkdir(parents=True)
+        for view, prefix in GT_VIEWS.items():
+            detections_from_gt(gt, prefix).to_csv(tmp / "detections" / f"{view}.csv", index=False)
+            g2 = gt.dropna(subset=[f"{prefix}_x"])
+            pd.DataFrame(
+                {
+                    "frame": g2["frame"] - 1,
+                    "id": g2["id"] - 1,
+                    "x": g2[f"{prefix}_x"],
+                    "y": g2[f"{prefix}_y"],
+                }
+            ).to_csv(tmp / "gt" / "tracks2d" / f"{view}.csv", index=False)
+        pd.DataFrame(
+            {
+                "frame": gt["frame"] - 1,
+                "id": gt["id"] - 1,
+                "x": gt["3d_x"] * CM,
+                "y": gt["3d_y"] * CM,
+                "z": gt["3d_z"] * CM,
+            }
+        ).to_csv(tmp / "gt" / "tracks3d.csv", index=False)
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    log.info("imported %s -> %s (%d fish, %d frames)", seq, out, fish, gt["frame"].nunique())
+    return out
