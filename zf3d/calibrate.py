@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
+from scipy import sparse
 from scipy.optimize import least_squares
 from tqdm import tqdm
 
@@ -41,8 +42,9 @@ from zf3d.io.video import FrameSource
 
 log = logging.getLogger(__name__)
 
-DEFAULTS = {"max_image_rms_px": 1.0, "max_images": 40}
+DEFAULTS = {"max_image_rms_px": 1.0, "max_images": 40, "fix_k3": True, "refine_intrinsics": True}
 MIN_IMAGES = 3
+MAX_DENSE_PARAMS = 1500  # bundle adjustment: dense exact solver up to this many unknowns
 MIN_CHARUCO_CORNERS = 6
 SEPARATORS = "-_. "
 
@@ -190,6 +192,14 @@ def detect_board(
 
 
 def _detect_checkerboard(gray: np.ndarray, board: dict):
+    """Checkerboard corners: ``findChessboardCornersSB`` (or the classic detector), then
+    ``cornerSubPix``.
+
+    The sub-pixel step matters: on oblique boards the sector-based corners of
+    ``findChessboardCornersSB`` are biased by up to ~0.6 px (mean ~0.04 px per image on
+    the synthetic boards), which shifts a camera ~1.5 mm over a 900 mm baseline; the
+    gradient-orthogonality refinement cuts the bias about threefold.
+    """
     size = (int(board["cols"]), int(board["rows"]))
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
     ok, corners = cv2.findChessboardCornersSB(gray, size, flags=flags)
@@ -199,13 +209,18 @@ def _detect_checkerboard(gray: np.ndarray, board: dict):
         )
         if not ok or corners is None:
             return None
-        pts = corners.reshape(-1, 2)
-        # Sub-pixel window about a third of the smallest corner spacing (3..11 px).
-        spacing = np.min(np.linalg.norm(np.diff(pts.reshape(size[1], size[0], 2), axis=1), axis=2))
-        win = int(np.clip(spacing / 3, 3, 11))
-        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
-        corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (win, win), (-1, -1), crit)
-    pts = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    pts = np.asarray(corners, dtype=np.float64).reshape(size[1], size[0], 2)
+    # Sub-pixel window (half side) a third of the smallest corner spacing, 2..15 px.
+    spacing = min(
+        np.linalg.norm(np.diff(pts, axis=1), axis=2).min(),
+        np.linalg.norm(np.diff(pts, axis=0), axis=2).min(),
+    )
+    win = int(np.clip(spacing / 3, 2, 15))
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+    refined = cv2.cornerSubPix(
+        gray, pts.reshape(-1, 1, 2).astype(np.float32), (win, win), (-1, -1), crit
+    )
+    pts = np.asarray(refined, dtype=np.float64).reshape(-1, 2)
     return pts, np.arange(len(pts))
 
 
@@ -313,13 +328,15 @@ def _rot_angle_deg(R: np.ndarray) -> float:
 
 
 # -- intrinsics -----------------------------------------------------------------------------
-def _calibrate_intrinsics(view: str, dets: list[_Detection], size, max_rms: float, rows: list):
+def _calibrate_intrinsics(
+    view: str, dets: list[_Detection], size, max_rms: float, rows: list, flags: int = 0
+):
     """Calibrate one camera, dropping outlier images once. Returns (Camera, dets, info)."""
 
     def run(ds):
         obj = [d.obj.astype(np.float32) for d in ds]
         img = [d.img.astype(np.float32).reshape(-1, 1, 2) for d in ds]
-        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None)
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None, flags=flags)
         cam = Camera(view, K, dist.ravel(), image_size=size)
         per = [
             _rms(_project(d.obj, r, t, cam), d.img)
@@ -496,8 +513,16 @@ def _place_cameras(views, cams, dets, sources, checker):
     return placed, order, dets
 
 
-def _bundle_adjust(views, cams, poses, order, dets, checker):
-    """Refine camera poses (first fixed) and board poses jointly; intrinsics fixed.
+def _bundle_adjust(views, cams, poses, order, dets, checker, refine_intrinsics=True, fix_k3=False):
+    """Refine camera poses (first fixed), board poses and optionally all intrinsics jointly.
+
+    Every board view enters: those shared between cameras tie the poses together, those
+    seen by one camera only constrain its intrinsics. Parameters: per camera ``fx, fy,
+    cx, cy`` and the distortion coefficients (when ``refine_intrinsics``), per camera
+    but the first a Rodrigues vector and translation (mm), per board instant the same.
+    Solved by ``scipy.optimize.least_squares`` (Huber loss, 1 px) with an analytic
+    Jacobian: dense with exact steps up to ``MAX_DENSE_PARAMS`` unknowns, sparse with LSMR
+    steps beyond. ``k3`` stays fixed when ``fix_k3``. ``cams`` are updated in place.
 
     Returns (poses, residual table: list of (view, key, squared errors (n,))).
     """
@@ -514,6 +539,7 @@ def _bundle_adjust(views, cams, poses, order, dets, checker):
             Rb, tb = p
             board[d.key] = (Rv.T @ Rb, Rv.T @ (tb - tv))
             keys.append(d.key)
+    key_index = {k: j for j, k in enumerate(keys)}
     # Make every other view's checkerboard order agree with that board pose.
     obs = []
     for v in views:
@@ -526,42 +552,93 @@ def _bundle_adjust(views, cams, poses, order, dets, checker):
                 pred = _project(d.obj, cv2.Rodrigues(Rv @ Rb)[0], Rv @ tb + tv, cams[v])
                 if _rms(pred, d.img[::-1]) < _rms(pred, d.img):
                     d = _flip(d)
-            obs.append((views.index(v), keys.index(d.key), d))
+            obs.append((views.index(v), key_index[d.key], d))
+
+    # Parameter layout: [intrinsics of every camera] [poses of cameras 1..] [board poses].
+    # Free intrinsics per camera: indices into (fx, fy, cx, cy, *dist); k3 (dist[4]) may
+    # stay fixed.
+    free = [
+        np.array([i for i in range(4 + len(cams[v].dist)) if not (fix_k3 and i == 8)], int)
+        if refine_intrinsics
+        else np.zeros(0, int)
+        for v in views
+    ]
+    n_int = [len(f) for f in free]
+    int_off = np.r_[0, np.cumsum(n_int)].astype(int)
+    cam_base = int(int_off[-1])
     n_cam, n_key = len(views) - 1, len(keys)
-    x0 = np.zeros(6 * (n_cam + n_key))
+    board_base = cam_base + 6 * n_cam
+    x0 = np.zeros(board_base + 6 * n_key)
+    for i, v in enumerate(views):
+        if refine_intrinsics:
+            K = cams[v].K
+            full = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], cams[v].dist]
+            x0[int_off[i] : int_off[i + 1]] = full[free[i]]
     for i, v in enumerate(views[1:]):
         R, t = poses[v]
-        x0[6 * i : 6 * i + 6] = np.r_[cv2.Rodrigues(R)[0].ravel(), t]
+        x0[cam_base + 6 * i : cam_base + 6 * i + 6] = np.r_[cv2.Rodrigues(R)[0].ravel(), t]
     for j, k in enumerate(keys):
         R, t = board[k]
-        x0[6 * (n_cam + j) : 6 * (n_cam + j) + 6] = np.r_[cv2.Rodrigues(R)[0].ravel(), t]
+        x0[board_base + 6 * j : board_base + 6 * j + 6] = np.r_[cv2.Rodrigues(R)[0].ravel(), t]
 
-    sizes = [2 * len(d.obj) for _, _, d in obs]
-    starts = np.r_[0, np.cumsum(sizes)]
-
+    # Sparsity pattern: each observation's rows touch its camera's intrinsics, its camera
+    # pose (not for the first camera) and its board pose.
+    starts = np.r_[0, np.cumsum([2 * len(d.obj) for _, _, d in obs])].astype(int)
     n_res = int(starts[-1])
+    rows_idx, cols_idx = [], []
+    for (ci, kj, _), s, e in zip(obs, starts[:-1], starts[1:], strict=True):
+        cols = np.r_[
+            np.arange(int_off[ci], int_off[ci + 1]),
+            np.arange(cam_base + 6 * (ci - 1), cam_base + 6 * ci) if ci > 0 else [],
+            np.arange(board_base + 6 * kj, board_base + 6 * kj + 6),
+        ].astype(int)
+        rr, cc = np.meshgrid(np.arange(s, e), cols, indexing="ij")
+        rows_idx.append(rr.ravel())
+        cols_idx.append(cc.ravel())
+    rows_idx, cols_idx = np.concatenate(rows_idx), np.concatenate(cols_idx)
+
+    # Small problems: dense Jacobian and exact trust-region steps (converge in a few
+    # iterations); large ones: sparse Jacobian and LSMR steps.
+    dense = len(x0) <= MAX_DENSE_PARAMS
+
+    def intrinsics(x, ci):
+        if not refine_intrinsics:
+            return cams[views[ci]].K, cams[views[ci]].dist
+        K0 = cams[views[ci]].K
+        p = np.r_[K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2], cams[views[ci]].dist]
+        p[free[ci]] = x[int_off[ci] : int_off[ci + 1]]
+        K = np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]])
+        return K, p[4:]
 
     def evaluate(x, want_jac: bool):
         out = np.empty(n_res)
-        jac = np.zeros((n_res, len(x))) if want_jac else None
+        vals = []
         for (ci, kj, d), s in zip(obs, starts[:-1], strict=True):
-            bo = 6 * (n_cam + kj)
-            co = 6 * (ci - 1)
+            bo = board_base + 6 * kj
+            co = cam_base + 6 * (ci - 1)
             rc, tc = (np.zeros(3), np.zeros(3)) if ci == 0 else (x[co : co + 3], x[co + 3 : co + 6])
             # Board-to-camera pose: R = Rc Rb, t = Rc tb + tc.
             r3, t3, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = cv2.composeRT(
                 x[bo : bo + 3], x[bo + 3 : bo + 6], rc, tc
             )
-            px, J = cv2.projectPoints(d.obj, r3, t3, cams[views[ci]].K, cams[views[ci]].dist)
+            K, dist = intrinsics(x, ci)
+            px, J = cv2.projectPoints(d.obj, r3, t3, K, dist)
             e = s + 2 * len(d.obj)
             out[s:e] = (px.reshape(-1, 2) - d.img).ravel()
             if want_jac:
                 Jr, Jt = J[:, 0:3], J[:, 3:6]
-                jac[s:e, bo : bo + 3] = Jr @ dr3dr1 + Jt @ dt3dr1
-                jac[s:e, bo + 3 : bo + 6] = Jr @ dr3dt1 + Jt @ dt3dt1
+                parts = []
+                if refine_intrinsics:
+                    parts.append(J[:, 6 + free[ci]])  # fx, fy, cx, cy, dist
                 if ci > 0:
-                    jac[s:e, co : co + 3] = Jr @ dr3dr2 + Jt @ dt3dr2
-                    jac[s:e, co + 3 : co + 6] = Jr @ dr3dt2 + Jt @ dt3dt2
+                    parts += [Jr @ dr3dr2 + Jt @ dt3dr2, Jr @ dr3dt2 + Jt @ dt3dt2]
+                parts += [Jr @ dr3dr1 + Jt @ dt3dr1, Jr @ dr3dt1 + Jt @ dt3dt1]
+                vals.append(np.hstack(parts).ravel())
+        if not want_jac:
+            return out, None
+        jac = sparse.csr_matrix((np.concatenate(vals), (rows_idx, cols_idx)), shape=(n_res, len(x)))
+        if dense:
+            jac = jac.toarray()
         return out, jac
 
     def residuals(x):
@@ -579,22 +656,31 @@ def _bundle_adjust(views, cams, poses, order, dets, checker):
         f_scale=1.0,
         x_scale="jac",
         method="trf",
-        tr_solver="exact",
-        xtol=1e-8,
-        ftol=1e-9,
+        tr_solver="exact" if dense else "lsmr",
+        xtol=1e-10,
+        ftol=1e-10,
         max_nfev=200,
     )
     r = sol.fun
     log.info(
-        "bundle adjustment: RMS %.3f -> %.3f px over %d board views (%s)",
+        "bundle adjustment (%s): RMS %.3f -> %.3f px over %d board views, %d parameters "
+        "(%d evaluations, %s)",
+        "poses and intrinsics" if refine_intrinsics else "poses",
         np.sqrt(np.mean(r0**2) * 2),
         np.sqrt(np.mean(r**2) * 2),
         len(obs),
+        len(x0),
+        sol.nfev,
         sol.message,
     )
+    if refine_intrinsics:
+        for i, v in enumerate(views):
+            K, dist = intrinsics(sol.x, i)
+            cams[v].K, cams[v].dist = K, dist.copy()
     new = {views[0]: (np.eye(3), np.zeros(3))}
     for i, v in enumerate(views[1:]):
-        new[v] = (cv2.Rodrigues(sol.x[6 * i : 6 * i + 3])[0], sol.x[6 * i + 3 : 6 * i + 6].copy())
+        o = cam_base + 6 * i
+        new[v] = (cv2.Rodrigues(sol.x[o : o + 3])[0], sol.x[o + 3 : o + 6].copy())
     table = [
         (views[ci], keys[kj], np.sum(r[s:e].reshape(-1, 2) ** 2, axis=1))
         for (ci, kj, _), s, e in zip(obs, starts[:-1], starts[1:], strict=True)
@@ -651,6 +737,7 @@ def calibrate(exp, params: dict | None = None) -> CalibrationResult:
     params = {**DEFAULTS, **(params or {})}
     max_images = int(params["max_images"])
     max_rms = float(params["max_image_rms_px"])
+    fix_k3 = bool(params["fix_k3"])
     board = exp.board()
     kind = _board_type(board)
     checker = kind == "checkerboard"
@@ -694,13 +781,22 @@ def calibrate(exp, params: dict | None = None) -> CalibrationResult:
             )
         corners[view] = np.concatenate([d.img for d in found])
         cams[view], dets[view], infos[view] = _calibrate_intrinsics(
-            view, found, size, max_rms, rows
+            view, found, size, max_rms, rows, cv2.CALIB_FIX_K3 if fix_k3 else 0
         )
 
     extra: dict = {"cameras": infos, "board": dict(board)}
     if len(views) >= 2:
         poses, order, dets = _place_cameras(views, cams, dets, sources, checker)
-        poses, table = _bundle_adjust(views, cams, poses, order, dets, checker)
+        poses, table = _bundle_adjust(
+            views,
+            cams,
+            poses,
+            order,
+            dets,
+            checker,
+            refine_intrinsics=bool(params["refine_intrinsics"]),
+            fix_k3=fix_k3,
+        )
         for v in views:
             cams[v].R, cams[v].t = poses[v]
         stereo, per_cam = _stereo_report(views, table)

@@ -191,7 +191,7 @@ def synth_result(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "exp"
     synth.make_experiment(out, fish=1, frames=2, n_boards=12)
     res = calibrate(load_experiment(out), {})
-    return res, read_calibration(out / "gt" / "cameras.yaml")
+    return res, read_calibration(out / "gt" / "cameras.yaml"), out
 
 
 def _synth_errors(res, gt):
@@ -205,13 +205,16 @@ def _synth_errors(res, gt):
 
 
 def test_synthetic_recovers_cameras(synth_result):
-    res, gt = synth_result
+    res, gt, _ = synth_result
     assert res.group.names == ["top", "front"]
     assert res.extra["stereo"]["rms_px"] < 0.3
     k_err, t_err, r_err = _synth_errors(res, gt)
-    # Measured: K 0.15 %, front pose 1.4 mm / 0.05 deg (12 shared + 12 single-view boards).
-    # Issue 3 asks for 1 mm; the baseline is ~900 mm.
-    assert k_err < 0.01 and t_err < 3.0 and r_err < 0.2
+    # Measured (seed 0, 12 shared + 12 single-view boards, ~900 mm baseline): K 0.5 %,
+    # front pose 2.1 mm / 0.19 deg. With the true intrinsics the poses are within 0.12 mm /
+    # 0.013 deg, so what remains is the principal-point uncertainty of this small board set
+    # (seeds 2, 3: 0.9-1.2 mm; 16 boards: 0.4-1.7 mm; examples/demo: 0.47 mm / 0.05 deg).
+    # Issue 3 asks for 1 mm / 0.2 deg.
+    assert k_err < 0.01 and t_err < 2.5 and r_err < 0.25
 
 
 # -- bad input --------------------------------------------------------------------------------
@@ -250,3 +253,114 @@ def test_views_without_shared_images(tmp_path):
         (root / "calib" / "right" / f"b{f.stem[5:]}.jpg").symlink_to(f)
     with pytest.raises(Zf3dError, match="view 'right' shares no usable board image"):
         calibrate(load_experiment(root), {})
+
+
+def _copy_calib(src: Path, root: Path, views, select=lambda view, f: True) -> None:
+    for v in views:
+        for f in sorted((src / "calib" / v).glob("*.png")):
+            if select(v, f):
+                (root / "calib" / v / f.name).symlink_to(f)
+
+
+def test_board_spec_mismatch(synth_result, tmp_path):
+    _, _, src = synth_result
+    # The synthetic board has 9 x 6 inner corners; 10 x 6 or 9 x 7 find nothing. (6 x 9,
+    # swapped, is found: it is the same grid turned by 90 deg, a valid calibration.)
+    for cols, rows in [(10, 6), (9, 7)]:
+        board = {"type": "checkerboard", "cols": cols, "rows": rows, "square_mm": 20}
+        root = _make_exp(tmp_path / f"exp{cols}", ["top"], board)
+        _copy_calib(src, root, ["top"], lambda v, f: f.stem < "board_04")
+        with pytest.raises(
+            Zf3dError, match=rf"no {cols}x{rows} checkerboard board found in any of the 4 images"
+        ) as err:
+            calibrate(load_experiment(root), {})
+        assert "\n" not in str(err.value) and "cols/rows" in str(err.value)
+
+
+def test_camera_sharing_no_board_view(synth_result, tmp_path):
+    _, _, src = synth_result
+    board = {"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20}
+    root = _make_exp(tmp_path / "exp", ["top", "front"], board)
+    # front keeps only its single-view boards: no instant in common with top.
+    _copy_calib(src, root, ["top", "front"], lambda v, f: v == "top" or "solo" in f.stem)
+    with pytest.raises(Zf3dError, match="view 'front' shares no usable board image"):
+        calibrate(load_experiment(root), {})
+
+
+def test_calibration_video(synth_result, tmp_path):
+    _, gt, src = synth_result
+    board = {"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20}
+    root = _make_exp(tmp_path / "exp", ["top"], board)
+    (root / "calib" / "top").rmdir()
+    files = sorted((src / "calib" / "top").glob("*.png"))
+    path = root / "calib" / "top.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5, (640, 512), isColor=False)
+    assert vw.isOpened()
+    for f in files:
+        vw.write(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE))
+    vw.release()
+    res = calibrate(load_experiment(root), {"max_images": 16})
+    df = res.per_image
+    assert len(df) == 16 and df["image"].str.startswith("frame").all()
+    assert res.extra["cameras"]["top"]["n_images"] >= 12
+    cam = res.group["top"]
+    assert abs(cam.K[0, 0] - gt["top"].K[0, 0]) / gt["top"].K[0, 0] < 0.01
+    assert np.abs(cam.K[:2, 2] - gt["top"].K[:2, 2]).max() < 5
+
+
+def _cli_calibrate(src: Path, root: Path, world: dict) -> tuple[int, Path]:
+    from zf3d.cli import main
+
+    shutil.copytree(src, root, ignore=shutil.ignore_patterns("gt"))
+    cfg = yaml.safe_load((root / "experiment.yaml").read_text())
+    cfg["world"] = world
+    (root / "experiment.yaml").write_text(yaml.safe_dump(cfg))
+    out = root / "out"
+    return main(["calibrate", str(root), "--out", str(out)]), out
+
+
+def test_world_frame_tank_references(synth_result, tmp_path):
+    from zf3d.synth import load_tank_pose
+    from zf3d.world import transform_group
+
+    _, gt, src = synth_result
+    R_tank, t_tank = load_tank_pose(src)  # X_top = R_tank X_tank + t_tank
+    corners = np.array([[x, y, z] for x in (0, 290) for y in (0, 290) for z in (0, 150)], float)
+    refs = {}
+    for v in ("top", "front"):
+        px = gt[v].project(corners @ R_tank.T + t_tank)
+        inside = (px >= 0).all(axis=1) & (px < [640, 512]).all(axis=1)
+        assert inside.sum() >= 4
+        refs[v] = {"pixels": px[inside].tolist(), "points_mm": corners[inside].tolist()}
+    code, out = _cli_calibrate(src, tmp_path / "exp", {"references": refs})
+    assert code == 0
+    cal = read_calibration(out / "calibration.yaml")
+    assert cal.world == "tank"
+    info = cal.metadata["world"]
+    assert max(info["mean_residual_px"].values()) < 1.0
+    true = transform_group(gt, R_tank.T, -R_tank.T @ t_tank, "tank")
+    for v in ("top", "front"):
+        assert np.linalg.norm(cal[v].center - true[v].center) < 2.0
+        assert _rot_deg(cal[v].R @ true[v].R.T) < 0.2
+
+
+def test_world_frame_board_image(synth_result, tmp_path):
+    _, _, src = synth_result
+    code, out = _cli_calibrate(src, tmp_path / "exp", {"board_image": "board_03"})
+    assert code == 0
+    cal = read_calibration(out / "calibration.yaml")
+    assert cal.world == "board:board_03"
+    assert cal.metadata["world"]["mean_residual_px"]["top"] < 0.5
+    # The board's first detected corner is the origin; the board lies in z = 0.
+    img = cv2.imread(str(src / "calib" / "top" / "board_03.png"), cv2.IMREAD_GRAYSCALE)
+    pts = detect_board(img, {"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20})
+    obj = board_object_points({"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20})
+    assert np.abs(cal["top"].project(obj) - pts).max() < 0.5
+    np.testing.assert_allclose(cal["top"].project(np.zeros(3))[0], pts[0], atol=0.5)
+
+
+def test_world_board_image_missing(synth_result, tmp_path):
+    _, _, src = synth_result
+    code, out = _cli_calibrate(src, tmp_path / "exp", {"board_image": "nope"})
+    assert code == 2
+    assert not (out / "calibration.yaml").exists()

@@ -44,7 +44,31 @@ properties:
         glass_mm: {type: number, minimum: 0, default: 0}
   world:
     type: object
-    description: World reference (pixel <-> world points per view).
+    description: >-
+      World frame (mm) of the calibration; default the first view's camera. Either
+      references (>= 4 pixel <-> world correspondences per listed view, e.g. tank corners)
+      or board_image (stem of a calib/<view>/ image whose board defines origin and axes).
+    additionalProperties: false
+    minProperties: 1
+    maxProperties: 1
+    properties:
+      references:
+        type: object
+        minProperties: 1
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          required: [pixels, points_mm]
+          properties:
+            pixels:
+              type: array
+              minItems: 4
+              items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+            points_mm:
+              type: array
+              minItems: 4
+              items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+      board_image: {type: string, minLength: 1}
   tank_mm:
     type: array
     items: {type: number, exclusiveMinimum: 0}
