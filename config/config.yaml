@@ -11,7 +11,7 @@ track2d:
   seed: 0
 
 fuse3d:
-  gate_mm: 8.0
+  gate_mm: 5.0
   smoother:
     enabled: true
 

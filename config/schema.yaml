@@ -53,16 +53,16 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      gate_mm: {type: number, exclusiveMinimum: 0, default: 8.0, description: "Largest ray-to-ray distance of a cross-view pair that starts a track, mm."}
+      gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "Largest ray-to-ray distance of a cross-view pair (3D hypotheses and new tracks), mm."}
       link_gate_px: {type: number, exclusiveMinimum: 0, default: 30.0, description: "Largest distance between a track's projected prediction and a candidate, px."}
       continuity_bonus_px: {type: number, minimum: 0, default: 3.0, description: "Cost reduction for the candidate that continues a track's 2D identity, px."}
       reproj_gate_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "Largest reprojection error of a pairing that starts a track, px."}
-      innovation_gate: {type: number, exclusiveMinimum: 0, default: 16.0, description: Largest squared Mahalanobis distance between a measurement and the track's prediction.}
+      innovation_gate: {type: number, exclusiveMinimum: 0, default: 25.0, description: Largest squared Mahalanobis distance between a measurement and the track's prediction.}
       single_view: {type: boolean, default: false, description: "Let one view alone update a track when the views disagree (ray measurement)."}
       max_speed_mm_s: {type: number, exclusiveMinimum: 0, default: 200.0, description: "Velocity prior of a new track, mm/s."}
       max_gap_frames: {type: integer, minimum: 0, default: 15, description: Frames without a measurement after which a track is lost and may restart elsewhere.}
-      sigma_isolated_px: {type: number, exclusiveMinimum: 0, default: 0.7, description: "2D position uncertainty of a fish alone in its blob, px."}
-      sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "2D position uncertainty of a fish sharing a blob, px."}
+      sigma_isolated_px: {type: number, exclusiveMinimum: 0, default: 1.0, description: "2D position uncertainty of a fish alone in its blob, px."}
+      sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 8.0, description: "2D position uncertainty of a fish sharing a blob, px."}
       smoother:
         type: object
         default: {}

@@ -31,16 +31,16 @@ from zf3d.errors import Zf3dError
 log = logging.getLogger(__name__)
 
 DEFAULTS = {
-    "gate_mm": 8.0,
+    "gate_mm": 5.0,
     "link_gate_px": 30.0,
     "continuity_bonus_px": 3.0,
     "reproj_gate_px": 12.0,
     "max_gap_frames": 15,
-    "innovation_gate": 16.0,
+    "innovation_gate": 25.0,
     "single_view": False,
     "max_speed_mm_s": 200.0,
-    "sigma_isolated_px": 0.7,
-    "sigma_merged_px": 12.0,
+    "sigma_isolated_px": 1.0,
+    "sigma_merged_px": 8.0,
     "smoother": {
         "enabled": True,
         "measurement_sigma_mm": 1.0,
@@ -215,6 +215,20 @@ class _Kalman:
         S = self.P[k, :3, :3] + R
         return float(y @ np.linalg.solve(S, y))
 
+    def innovations(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Squared Mahalanobis distances (len(idx), len(z)) of measurements z (m, 3), R (m, 3, 3).
+
+        NaN where a measurement is not finite.
+        """
+        y = z[None] - self.x[idx, None, :3]  # (a, m, 3)
+        S = self.P[idx, None, :3, :3] + R[None]
+        ok = np.isfinite(y).all(-1) & np.isfinite(S).all((-1, -2))
+        out = np.full(ok.shape, np.nan)
+        if ok.any():
+            sol = np.linalg.solve(S[ok], y[ok][..., None])[..., 0]
+            out[ok] = np.einsum("ni,ni->n", y[ok], sol)
+        return out
+
     def update(self, k: int, z: np.ndarray, R: np.ndarray) -> None:
         S = self.P[k, :3, :3] + R
         K = np.linalg.solve(S, self.P[k, :3, :]).T  # (6, 3)
@@ -314,34 +328,74 @@ def link3d(
                 keep = cost[r, c] < _BIG
                 assign[r[keep], v] = c[keep]
             pix, mer = _candidates(views, fi, assign)
-            pts, cov, rep = weighted_points(group, pix, mer, p)
-            for a, k in enumerate(active):
-                best = None
-                if np.isfinite(pts[a]).all():
-                    g2 = kf.innovation(k, pts[a], cov[a])
-                    if g2 <= p["innovation_gate"]:
-                        best = (pts[a], cov[a], float(np.nanmean(rep[:, a])), assign[a])
-                if best is None and p["single_view"]:  # the views disagree: try each alone
-                    tries = []
-                    for v in np.flatnonzero(assign[a] >= 0):
-                        z, R = _ray_measurement(
-                            group.cameras[v], pix[v, a], mer[v, a], kf.x[k, :3], p
-                        )
-                        g2 = kf.innovation(k, z, R)
-                        if g2 <= p["innovation_gate"]:
-                            one = np.full(V, -1)
-                            one[v] = assign[a, v]
-                            tries.append((g2, (z, R, 0.0, one)))
-                    if tries:
-                        best = min(tries, key=lambda t: t[0])[1]
-                if best is None:
-                    continue
-                z, R, reproj, cand = best
-                kf.update(k, z, R)
+            own_pts, own_cov, own_rep = weighted_points(group, pix, mer, p)
+            # Hypotheses: each track's own projection-based pick, plus every cross-view
+            # pairing by ray distance (:func:`associate`) of this frame's candidates. Tracks
+            # take hypotheses by linear assignment on the innovation (Mahalanobis distance to
+            # their prediction): the best joint identity hypothesis, in 3D.
+            valid = [np.flatnonzero(np.isfinite(vw.xy[fi]).all(axis=1)) for vw in views]
+            pairs = associate(
+                group, [vw.xy[fi, valid[v]] for v, vw in enumerate(views)], p["gate_mm"]
+            )
+            pair_cand = (
+                np.stack(
+                    [
+                        np.where(pairs[:, v] >= 0, valid[v][np.maximum(pairs[:, v], 0)], -1)
+                        for v in range(V)
+                    ],
+                    axis=1,
+                )
+                if len(pairs)
+                else np.zeros((0, V), int)
+            )
+            ppix, pmer = _candidates(views, fi, pair_cand)
+            pair_pts, pair_cov, pair_rep = weighted_points(group, ppix, pmer, p)
+            hyp_cand = np.concatenate([assign, pair_cand])
+            hyp_pts = np.concatenate([own_pts, pair_pts])
+            hyp_cov = np.concatenate([own_cov, pair_cov])
+            hyp_rep = np.concatenate([own_rep, pair_rep], axis=1)
+            g2 = kf.innovations(active, hyp_pts, hyp_cov)  # (A, H)
+            ok = (
+                np.isfinite(g2) & (g2 <= p["innovation_gate"]) & ((hyp_cand >= 0).sum(1) >= 2)[None]
+            )
+            cost = np.where(ok, g2, _BIG)
+            r, c = linear_sum_assignment(cost)
+            keep = cost[r, c] < _BIG
+            order = np.argsort(cost[r[keep], c[keep]])
+            updated = np.zeros(active.size, bool)
+            for a, h in zip(r[keep][order], c[keep][order], strict=True):
+                cand = hyp_cand[h]
+                if any(used[v][cand[v]] for v in np.flatnonzero(cand >= 0)):
+                    continue  # a better-fitting track already explains one of its candidates
+                k = active[a]
+                kf.update(k, hyp_pts[h], hyp_cov[h])
                 last[k], last_cand[k] = fi, cand
                 for v in np.flatnonzero(cand >= 0):
                     used[v][cand[v]] = True
-                store(int(f), int(k), z, R, reproj, cand)
+                updated[a] = True
+                store(
+                    int(f), int(k), hyp_pts[h], hyp_cov[h], float(np.nanmean(hyp_rep[:, h])), cand
+                )
+            if p["single_view"]:  # one view alone (a ray) for tracks the pairs did not fit
+                for a in np.flatnonzero(~updated):
+                    k, tries = active[a], []
+                    for v in np.flatnonzero(assign[a] >= 0):
+                        if used[v][assign[a, v]]:
+                            continue
+                        z, R = _ray_measurement(
+                            group.cameras[v], pix[v, a], mer[v, a], kf.x[k, :3], p
+                        )
+                        g = kf.innovation(k, z, R)
+                        if g <= p["innovation_gate"]:
+                            tries.append((g, v, z, R))
+                    if tries:
+                        _, v, z, R = min(tries, key=lambda t: t[0])
+                        cand = np.full(V, -1)
+                        cand[v] = assign[a, v]
+                        kf.update(k, z, R)
+                        last[k], last_cand[k] = fi, cand
+                        used[v][cand[v]] = True
+                        store(int(f), int(k), z, R, 0.0, cand)
         # Lost (or not yet started) tracks take the pairings of the candidates left over.
         lost = np.setdiff1d(np.arange(n_fish), active)
         if lost.size:
