@@ -48,6 +48,7 @@ properties:
       sigma_theta2_deg: {type: number, exclusiveMinimum: 0, default: 7.271, description: "Wide turning Gaussian, deg (paper 4.1)."}
       theta_mix: {type: number, minimum: 0, maximum: 1, default: 0.5, description: Weight of the narrow turning Gaussian.}
       turn_decay: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "Attenuation constant d of eq. (6)."}
+      motion_model: {enum: [hybrid, uniform], default: hybrid, description: "Particle motion model: hybrid = third-order step model and attenuated turning (paper eq. 3-7); uniform = constant velocity, the last step along the last head direction (the paper's Fig. 5 comparison)."}
   fuse3d:
     type: object
     default: {}

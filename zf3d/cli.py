@@ -220,6 +220,25 @@ def cmd_track2d(a) -> None:
     )
 
 
+def cmd_fit_motion(a) -> None:
+    from zf3d import motion
+    from zf3d.io.tables import read_table
+
+    tracks = read_table(a.tracks2d, motion.REQUIRED_COLUMNS)
+    fit = motion.fit_motion(tracks, fps=a.fps, min_len=a.min_len)
+    log.info("track2d motion parameters from %s: %s", a.tracks2d, motion.motion_params(fit))
+    for fish, f in fit["per_fish"].items():
+        log.info("  fish %s: %s", fish, {k: f[k] for k in motion.MOTION_KEYS})
+    if a.out:
+        motion.write_motion_yaml(fit, a.out, source=a.tracks2d)
+        log.info("wrote %s (use it as: zf3d track2d ... --params %s)", a.out, a.out)
+    else:
+        print(yaml.safe_dump(motion.motion_params(fit), sort_keys=False), end="")
+    if a.figure:
+        motion.motion_figure(tracks, fit, a.figure)
+        log.info("wrote %s", a.figure)
+
+
 def cmd_fuse3d(a) -> None:
     from zf3d.fuse3d import fuse
     from zf3d.io.calibration import read_calibration
@@ -485,6 +504,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--view", required=True)
     p.add_argument("--params", help="the track2d config section, as JSON or a YAML file")
+
+    p = stage(
+        "fit-motion",
+        cmd_fit_motion,
+        "fit the motion parameters (sigma_v, turning sigmas, d) to a 2D track table",
+        exp=False,
+        out=False,
+    )
+    p.add_argument("tracks2d", help="2D track table (OUT/tracks2d/VIEW.csv)")
+    p.add_argument("--out", help="write the track2d parameters to this YAML (a --params file)")
+    p.add_argument("--figure", help="write the histograms with the fits to this PNG")
+    p.add_argument("--fps", type=float, help="frame rate, frames/s (adds the speed in px/s)")
+    p.add_argument("--min-len", type=int, default=10, help="shortest confident segment, frames")
 
     p = stage(
         "fuse3d", cmd_fuse3d, "associate views, triangulate, link, smooth -> OUT/tracks3d.csv"

@@ -56,6 +56,7 @@ DEFAULTS: dict = {
     "sigma_theta2_deg": 7.271,
     "theta_mix": 0.5,
     "turn_decay": 0.5,
+    "motion_model": "hybrid",
 }
 
 OUTPUT_COLUMNS = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting"]
@@ -68,6 +69,7 @@ LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
 MAX_STEP_GAIN = 1.5  # L_t is clipped to [0, MAX_STEP_GAIN * max(last three steps)]
+MOTION_MODELS = ("hybrid", "uniform")  # "uniform": constant velocity (the paper's Fig. 5)
 BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers from bad predictions)
 SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
 MAX_BACKWARD_FRAMES = 300  # frames before initialisation kept (as masks) for the backward pass
@@ -112,6 +114,7 @@ def params_with_defaults(params: dict | None) -> dict:
         ("sigma_theta2_deg", float(p["sigma_theta2_deg"]) > 0, "> 0"),
         ("theta_mix", 0 <= float(p["theta_mix"]) <= 1, "in [0, 1]"),
         ("turn_decay", 0 <= float(p["turn_decay"]) <= 1, "in [0, 1]"),
+        ("motion_model", p["motion_model"] in MOTION_MODELS, "hybrid or uniform"),
     ]
     for key, ok, want in checks:
         if not ok:
@@ -166,6 +169,40 @@ def predict_step_length(steps: np.ndarray) -> np.ndarray:
     s1, s2, s3 = steps[..., 0], steps[..., 1], steps[..., 2]
     pred = s1 + (s1 - s2) + 0.5 * (s1 - 2.0 * s2 + s3)
     return np.clip(pred, 0.0, MAX_STEP_GAIN * steps.max(axis=-1))
+
+
+def motion_means(
+    steps: np.ndarray, ang_hist: np.ndarray, model: str, turn_decay: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted step length and turn per fish for a motion model.
+
+    Parameters
+    ----------
+    steps : ndarray, shape (n, 3)
+        The last step lengths, most recent first, px/frame.
+    ang_hist : ndarray, shape (n, 2)
+        The last two head directions, most recent first, deg.
+    model : {"hybrid", "uniform"}
+        ``"hybrid"``: third-order step model, eq. (4), and attenuated turn
+        ``turn_decay (delta_{t-1} - delta_{t-2})``, eq. (6). ``"uniform"``: constant
+        velocity, the last step along the last head direction (the paper's Fig. 5
+        comparison).
+    turn_decay : float
+        Attenuation constant ``d`` of eq. (6).
+
+    Returns
+    -------
+    step_mean, turn_mean : ndarray, shape (n,)
+        Step length (px/frame) and signed turn (deg).
+    """
+    steps = np.asarray(steps, dtype=np.float64)
+    ang_hist = np.asarray(ang_hist, dtype=np.float64)
+    if model == "uniform":
+        return steps[..., 0].copy(), np.zeros(ang_hist.shape[:-1])
+    if model != "hybrid":
+        raise Zf3dError(f"track2d.motion_model = {model!r}: must be one of {MOTION_MODELS}")
+    turn = turn_decay * wrap180(ang_hist[..., 0] - ang_hist[..., 1])
+    return predict_step_length(steps), turn
 
 
 def sample_turn(
@@ -733,8 +770,9 @@ class ParticleTracker:
 
         # ---- predict
         steps = np.linalg.norm(np.diff(self.pos_hist, axis=1), axis=-1)  # (n, 3) newest first
-        step_mean = predict_step_length(steps)
-        turn_mean = p["turn_decay"] * wrap180(self.ang_hist[:, 0] - self.ang_hist[:, 1])
+        step_mean, turn_mean = motion_means(
+            steps, self.ang_hist, p["motion_model"], p["turn_decay"]
+        )
         short = self.hist_len < self.HIST
         step_mean = np.where(short, 0.0, step_mean)
         turn_mean = np.where(self.hist_len < 2, 0.0, turn_mean)

@@ -53,7 +53,7 @@ def test_import_and_track_sequence(tmp_path, name, n_fish, n_frames):
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((tmp_path / "res" / f"zef{name}" / "evaluation.json").read_text())["3d"]
     # Issue 5's target from unlabelled ground-truth detections: MOTA >= 0.99, IDF1 >= 0.98
-    # (a naive tracker: 0.98 / 0.92 on 01, 0.98 / 0.69 on 02). Measured 2026-12-12:
+    # (a naive tracker: MOTA / IDF1 0.98 / 0.92 on 01, 0.92 / 0.69 on 02). Measured 2026-12-12:
     # 01: 0.995 / 0.998, 02: 1.000 / 1.000, MOTP ~0.6 mm.
     assert m["mota"] >= 0.99 and m["idf1"] >= 0.98 and m["motp"] < 1.0, m
     t3 = pd.read_csv(tmp_path / "res" / f"zef{name}" / "tracks3d.csv")
