@@ -1,0 +1,146 @@
+"""zf3d's 2D tracker against two baselines on the same detections; prints a Markdown table.
+
+Trackers:
+
+- ``zf3d (hybrid)``: :func:`zf3d.track2d.track_source` with the default parameters;
+- ``uniform motion``: the same filter with ``motion_model: uniform`` (constant velocity, no
+  third-order step model and no attenuated turning; the paper's Fig. 5 comparison);
+- ``Hungarian NN``: :func:`zf3d.baselines.hungarian_nn` on the blobs of
+  :func:`zf3d.baselines.detect_source` (same background, threshold and blobs as track2d).
+
+Sets: synthetic top views (640 x 512, :func:`zf3d.synth.make_experiment`, mono, no boards)
+with 5 and 10 fish, and the real FastTrack set ``../shared/data/fasttrack`` (14 fish,
+200 frames) when present. Metrics from :func:`zf3d.evaluate.evaluate`: MOTA, IDF1, ID
+switches (2D match threshold 8 px synthetic, 5 px FastTrack), and frames/s (detection
+included, background sampling included, one process, wall clock).
+
+Usage::
+
+    python benchmarks/trackers.py [--frames 600] [--seed 0] [--nn-gate 30] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+
+
+def _runs(src_path: Path, n: int, nn_gate: float):
+    from zf3d.baselines import detect_source, hungarian_nn
+    from zf3d.io.video import FrameSource
+    from zf3d.track2d import track_source
+
+    def pf(model):
+        return lambda: track_source(FrameSource(src_path), n, {"motion_model": model})
+
+    def nn():
+        return hungarian_nn(detect_source(FrameSource(src_path), {}), n, nn_gate)
+
+    return [
+        ("zf3d (hybrid)", pf("hybrid")),
+        ("uniform motion", pf("uniform")),
+        ("Hungarian NN", nn),
+    ]
+
+
+def _score(name, runs, gt, threshold, frames, n_frames):
+    from zf3d.evaluate import evaluate
+
+    rows = []
+    for tracker, fn in runs:
+        t0 = time.perf_counter()
+        df = fn()
+        dt = time.perf_counter() - t0
+        m = evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames=frames)
+        rows.append((name, tracker, m, n_frames / dt, int(df["id"].nunique())))
+        print(f"  {name} / {tracker}: done in {dt:.1f} s", file=sys.stderr)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=600, help="frames per synthetic video")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic videos")
+    ap.add_argument(
+        "--nn-gate", type=float, default=30.0, help="Hungarian NN linking gate, px (default 30)"
+    )
+    ap.add_argument("--skip-synth", action="store_true")
+    ap.add_argument("--out", help="also write the table (Markdown) to this file")
+    a = ap.parse_args()
+    sys.path.insert(0, str(REPO))
+    logging.disable(logging.INFO)
+    from zf3d.synth import make_experiment
+
+    rows = []
+    notes = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if not a.skip_synth:
+            for n in (5, 10):
+                exp = make_experiment(
+                    Path(tmp) / f"s{n}",
+                    fish=n,
+                    frames=a.frames,
+                    mono=True,
+                    seed=a.seed,
+                    image_size=(640, 512),
+                    n_boards=0,
+                )
+                gt = pd.read_csv(exp / "gt" / "tracks2d" / "top.csv")
+                name = f"synthetic {n} fish, {a.frames} frames"
+                rows += _score(
+                    name, _runs(exp / "videos" / "top.mp4", n, a.nn_gate), gt, 8.0, "all", a.frames
+                )
+    ft = DATA / "fasttrack"
+    if (ft / "tracking.txt").is_file():
+        ref = pd.read_csv(ft / "tracking.txt", sep="\t")
+        gt = ref.rename(columns={"xBody": "x", "yBody": "y", "imageNumber": "frame"})[
+            ["frame", "id", "x", "y"]
+        ]
+        n_img = len(list((ft / "images").iterdir()))
+        full = int((gt.groupby("frame").size() == 14).sum())
+        notes.append(
+            f"FastTrack reference: {len(gt)} points of {14 * n_img} fish-frames "
+            f"({n_img - gt['frame'].nunique()} frames absent, {full} frames with all 14 fish); "
+            "scored with frames='gt': frames absent from the reference are not scored; in a "
+            "scored frame a tracker point with no reference point within 5 px (e.g. a fish the "
+            "reference left out during a crossing) counts as a false positive, so MOTA is a "
+            "lower bound there; IDF1 counts it as an unmatched prediction."
+        )
+        rows += _score(
+            f"FastTrack 14 fish, {n_img} frames",
+            _runs(ft / "images", 14, a.nn_gate),
+            gt,
+            5.0,
+            "gt",
+            n_img,
+        )
+    lines = [
+        f"zf3d 2D trackers vs baselines, {time.strftime('%Y-%m-%d')}, "
+        f"`python benchmarks/trackers.py --frames {a.frames} --seed {a.seed} --nn-gate {a.nn_gate:g}`",
+        "",
+        "| set | tracker | MOTA | IDF1 | ID switches | FP | FN | ids | frames/s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, tracker, m, fps, ids in rows:
+        lines.append(
+            f"| {name} | {tracker} | {m['mota']:.3f} | {m['idf1']:.3f} | {m['num_switches']} | "
+            f"{m['num_false_positives']} | {m['num_misses']} | {ids} | {fps:.1f} |"
+        )
+    lines += ["", *notes]
+    text = "\n".join(lines)
+    print(text)
+    if a.out:
+        Path(a.out).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
