@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from workflow_helpers import run_snakemake
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -32,25 +30,7 @@ def test_import_and_track_sequence(tmp_path, name, n_fish, n_frames):
 
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text("evaluate:\n  threshold_mm: 5.0\n")  # the benchmark's protocol: 0.5 cm
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        "--snakefile",
-        str(REPO / "Snakefile"),
-        "--cores",
-        "2",
-        "--directory",
-        str(tmp_path),
-        "--configfile",
-        str(cfg),
-        "--config",
-        f"experiments={exp}",
-        f"results={tmp_path / 'res'}",
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    run_snakemake(tmp_path, exp, tmp_path / "res", "--configfile", str(cfg))
     m = json.loads((tmp_path / "res" / f"zef{name}" / "evaluation.json").read_text())["3d"]
     # Issue 5's target from unlabelled ground-truth detections: MOTA >= 0.99, IDF1 >= 0.98
     # (a naive tracker: MOTA / IDF1 0.98 / 0.92 on 01, 0.92 / 0.69 on 02). Measured 2026-12-12:

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from workflow_helpers import run_snakemake, venv_env
 
 from zf3d.synth import make_experiment
 
@@ -18,30 +18,11 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _env():
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    return env
+    return venv_env()
 
 
-def _snakemake(tmp_path, exp, results, *extra):
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        "--snakefile",
-        str(REPO / "Snakefile"),
-        "--cores",
-        "2",
-        "--directory",
-        str(tmp_path),
-        "--config",
-        f"experiments={exp}",
-        f"results={results}",
-        *extra,
-    ]
-    proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+def _snakemake(workdir, exp, results, *extra):
+    return run_snakemake(workdir, exp, results, *extra)
 
 
 def _job_stats(text: str) -> dict[str, int]:
