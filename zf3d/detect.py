@@ -12,12 +12,14 @@ import logging
 import cv2
 import numpy as np
 import pandas as pd
+from scipy import ndimage
 
 from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
 BLOB_COLUMNS = ["label", "x", "y", "area", "major", "minor", "angle"]
+SPLIT_LEVELS = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0)  # threshold multipliers tried on a merged blob
 
 
 def _check_stack(frames: np.ndarray) -> np.ndarray:
@@ -111,9 +113,11 @@ def foreground_mask(
         )
     if polarity not in ("dark", "bright"):
         raise Zf3dError(f"polarity {polarity!r}: expected 'dark' or 'bright'")
-    diff = frame.astype(np.float32) - np.asarray(background, dtype=np.float32)
-    if polarity == "dark":
-        diff = -diff
+    return mask_from_contrast(contrast(frame, background, polarity), threshold, open_size)
+
+
+def mask_from_contrast(diff: np.ndarray, threshold: float, open_size: int = 2) -> np.ndarray:
+    """The foreground mask of :func:`foreground_mask` from a precomputed :func:`contrast`."""
     mask = (diff > threshold).astype(np.uint8)
     if open_size > 1:
         # erode and dilate with opposite anchors so that even-sized kernels do not shift
@@ -122,6 +126,24 @@ def foreground_mask(
         mask = cv2.dilate(mask, k, anchor=(open_size - 1, open_size - 1))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     return mask.astype(bool)
+
+
+def contrast(frame: np.ndarray, background: np.ndarray, polarity: str) -> np.ndarray:
+    """Grey-level difference to the background, positive on the fish side.
+
+    Parameters
+    ----------
+    frame : ndarray, shape (h, w), uint8
+    background : ndarray, shape (h, w), float
+    polarity : {"dark", "bright"}
+
+    Returns
+    -------
+    ndarray, shape (h, w), float32
+        ``background - frame`` for dark fish, ``frame - background`` for bright fish.
+    """
+    diff = np.asarray(frame, dtype=np.float32) - np.asarray(background, dtype=np.float32)
+    return -diff if polarity == "dark" else diff
 
 
 def ellipse_from_moments(
@@ -230,23 +252,46 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
         return labels, pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
             {"label": np.int32, "area": np.int64}
         )
+    return labels, blob_table(labels, k)
+
+
+def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:
+    """The blob table of a label image with labels 1..k (PCA ellipse per label).
+
+    Parameters
+    ----------
+    labels : ndarray, shape (h, w), int
+        0 = background, 1..k = blobs (every label present).
+    k : int
+
+    Returns
+    -------
+    DataFrame
+        As :func:`find_blobs`.
+    """
+    if k == 0:
+        return pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
+            {"label": np.int32, "area": np.int64}
+        )
     ys, xs = np.nonzero(labels)
     lv = labels[ys, xs]
-    # moments about each blob's bounding-box corner, for numerical accuracy
-    x0 = stats[keep, cv2.CC_STAT_LEFT].astype(np.float64)
-    y0 = stats[keep, cv2.CC_STAT_TOP].astype(np.float64)
+    m = k + 1
+    cnt = np.bincount(lv, minlength=m)[1:]
+    # moments about each blob's first pixel, for numerical accuracy
+    first = np.full(m, -1, dtype=np.int64)
+    first[lv[::-1]] = np.arange(lv.size)[::-1]
+    x0 = xs[first[1:]].astype(np.float64)
+    y0 = ys[first[1:]].astype(np.float64)
     dx = xs - x0[lv - 1]
     dy = ys - y0[lv - 1]
-    m = k + 1
 
     def bc(w):
         return np.bincount(lv, weights=w, minlength=m)[1:]
 
-    cnt = np.bincount(lv, minlength=m)[1:]
     cx, cy, major, minor, angle = ellipse_from_moments(
         cnt, bc(dx), bc(dy), bc(dx * dx), bc(dx * dy), bc(dy * dy)
     )
-    blobs = pd.DataFrame(
+    return pd.DataFrame(
         {
             "label": np.arange(1, k + 1, dtype=np.int32),
             "x": cx + x0,
@@ -257,4 +302,78 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
             "angle": angle,
         }
     )
-    return labels, blobs
+
+
+def split_blobs(
+    diff: np.ndarray,
+    labels: np.ndarray,
+    blobs: pd.DataFrame,
+    threshold: float,
+    big_area: float,
+    min_area: int,
+    levels: tuple[float, ...] = SPLIT_LEVELS,
+) -> tuple[np.ndarray, pd.DataFrame]:
+    """Split blobs that hold touching fish at higher contrast thresholds.
+
+    Fish that touch usually touch with their faint fins and tails; their dark bodies stay
+    apart. A blob of at least ``big_area`` pixels is re-thresholded at ``threshold *
+    level`` for increasing ``levels`` until it falls into two or more cores of at least
+    ``min_area`` pixels (and a fifth of the largest core); its pixels are then shared among
+    the cores by nearest core pixel, so each piece keeps its fins and tail and its centroid
+    stays comparable with that of an isolated fish.
+
+    Parameters
+    ----------
+    diff : ndarray, shape (h, w), float
+        Contrast to the background (:func:`contrast`), grey levels.
+    labels, blobs
+        From :func:`find_blobs`.
+    threshold : float
+        The detection threshold, grey levels.
+    big_area : float
+        Blobs with fewer pixels are left alone, px.
+    min_area : int
+        Smallest core, px.
+    levels : tuple of float
+        Threshold multipliers tried in order.
+
+    Returns
+    -------
+    labels, blobs
+        As :func:`find_blobs`; a split blob's first piece keeps its label, the others are
+        numbered after the existing blobs.
+    """
+    big = blobs["label"].to_numpy()[blobs["area"].to_numpy() >= big_area]
+    if big.size == 0:
+        return labels, blobs
+    labels = labels.copy()
+    k = len(blobs)
+    changed = False
+    slices = ndimage.find_objects(labels)
+    for lab in big:
+        sl = slices[lab - 1]
+        region = labels[sl] == lab
+        d = diff[sl]
+        for level in levels:
+            core = (region & (d > threshold * level)).astype(np.uint8)
+            n_c, cl, st, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+            area = st[1:, cv2.CC_STAT_AREA]
+            ok = area >= max(min_area, 0.2 * area.max(initial=0))
+            if ok.sum() < 2:
+                if not area.size or area.max() < min_area:
+                    break  # the cores only shrink from here
+                continue
+            keep = np.zeros(n_c, dtype=np.int64)
+            keep[1:][ok] = np.arange(1, int(ok.sum()) + 1)
+            cores = keep[cl]
+            # nearest core pixel for every pixel of the blob
+            _, (iy, ix) = ndimage.distance_transform_edt(cores == 0, return_indices=True)
+            piece = cores[iy, ix]
+            new = np.where(piece == 1, lab, k + piece - 1).astype(labels.dtype)
+            labels[sl][region] = new[region]
+            k += int(ok.sum()) - 1
+            changed = True
+            break
+    if not changed:
+        return labels, blobs
+    return labels, blob_table(labels, k)

@@ -39,7 +39,15 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
-from zf3d.detect import estimate_background, find_blobs, foreground_mask, polarity
+from zf3d import stitch as stitching
+from zf3d.detect import (
+    contrast,
+    estimate_background,
+    find_blobs,
+    mask_from_contrast,
+    polarity,
+    split_blobs,
+)
 from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
@@ -57,6 +65,8 @@ DEFAULTS: dict = {
     "theta_mix": 0.5,
     "turn_decay": 0.5,
     "motion_model": "hybrid",
+    "split_blobs": True,
+    "stitch": dict(stitching.DEFAULTS),
 }
 
 OUTPUT_COLUMNS = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting"]
@@ -82,6 +92,7 @@ JOINT_RESAMPLE_POWER = 0.3  # merged fish resample on weight**power (keeps the c
 JOINT_STAGES = 2  # annealing stages: redraw particles around the fit and score again
 ANNEAL_PX = 1.5  # position jitter of a redrawn particle, px
 ANNEAL_DEG = 6.0  # orientation jitter of a redrawn particle, deg
+SPLIT_AREA_RATIO = 1.5  # blobs this many single-fish areas large are tried for a split
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -115,10 +126,13 @@ def params_with_defaults(params: dict | None) -> dict:
         ("theta_mix", 0 <= float(p["theta_mix"]) <= 1, "in [0, 1]"),
         ("turn_decay", 0 <= float(p["turn_decay"]) <= 1, "in [0, 1]"),
         ("motion_model", p["motion_model"] in MOTION_MODELS, "hybrid or uniform"),
+        ("split_blobs", isinstance(p["split_blobs"], bool), "true or false"),
+        ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
     ]
     for key, ok, want in checks:
         if not ok:
             raise Zf3dError(f"track2d.{key} = {p[key]!r}: must be {want}")
+    p["stitch"] = stitching.params_with_defaults(p["stitch"])
     return p
 
 
@@ -982,10 +996,21 @@ def track(
         for c in OUTPUT_COLUMNS[2:]:
             cols[c].append(np.asarray(out[c]))
 
+    def detect(frame: np.ndarray) -> tuple[np.ndarray, pd.DataFrame]:
+        diff = contrast(frame, background, pol)
+        labels, blobs = find_blobs(mask_from_contrast(diff, p["threshold"]), p["min_area_px"])
+        if p["split_blobs"] and len(blobs):
+            single = tracker.area_ref if tracker.initialised else float(blobs["area"].median())
+            labels, blobs = split_blobs(
+                diff, labels, blobs, p["threshold"], SPLIT_AREA_RATIO * single, p["min_area_px"]
+            )
+        return labels, blobs
+
     seen = 0
     # Frames before the first one that shows n_fish fish (fish merged at the start) are
-    # kept as masks and tracked backwards from that frame afterwards, so they get rows too.
-    early: list[tuple[int, np.ndarray]] = []
+    # kept (as sparse labels) and tracked backwards from that frame afterwards, so they get
+    # rows too.
+    early: list[tuple[int, tuple]] = []
     backward: ParticleTracker | None = None
     for t, frame in enumerate(tqdm(frames, total=n_frames, desc="track2d", disable=None)):
         frame = np.asarray(frame)
@@ -994,21 +1019,22 @@ def track(
         if pol == "auto":
             pol = polarity(frame, background)
             log.info("fish polarity: %s", pol)
-        mask = foreground_mask(frame, background, p["threshold"], pol)
-        labels, blobs = find_blobs(mask, p["min_area_px"])
+        labels, blobs = detect(frame)
         out = tracker.update(labels, blobs)
         seen += 1
         if out is None:
             if len(early) < MAX_BACKWARD_FRAMES:
-                early.append((t, mask))
+                ys, xs = np.nonzero(labels)
+                early.append((t, (labels.shape, ys, xs, labels[ys, xs], blobs)))
             continue
         if early and backward is None:
             backward = copy.deepcopy(tracker)
         emit(t, out)
     if backward is not None:
         log.info("tracking the %d frames before initialisation backwards", len(early))
-        for t, mask in reversed(early):
-            labels, blobs = find_blobs(mask, p["min_area_px"])
+        for t, (shape, ys, xs, lv, blobs) in reversed(early):
+            labels = np.zeros(shape, dtype=np.int32)
+            labels[ys, xs] = lv
             emit(t, backward.update(labels, blobs))
     if not cols["frame"]:
         raise Zf3dError(
@@ -1018,6 +1044,8 @@ def track(
     df = pd.DataFrame({c: np.concatenate(v) for c, v in cols.items()})
     df = df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
     df = df.astype({"frame": np.int64, "id": np.int64, "n_in_blob": np.int64, "coasting": bool})
+    if p["stitch"]["enabled"]:
+        df = stitching.stitch(df, p["stitch"])
     log.info(
         "tracked %d fish over %d frames (%.1f %% coasting rows)",
         n_fish,

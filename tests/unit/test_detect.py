@@ -121,3 +121,29 @@ def test_mask_rejects_bad_input():
         foreground_mask(np.zeros((5, 5), np.uint8), np.zeros((6, 5)), 25, "dark")
     with pytest.raises(Zf3dError):
         foreground_mask(np.zeros((5, 5), np.uint8), np.zeros((5, 5)), 25, "grey")
+
+
+def test_split_blobs_separates_touching_bodies():
+    from zf3d.detect import contrast, split_blobs
+
+    bg = np.full((80, 120), 200.0, np.float32)
+    img = np.full((80, 120), 200, np.uint8)
+    cv2.ellipse(img, ((40, 40), (30, 8), 0), 80, -1)  # two dark bodies ...
+    cv2.ellipse(img, ((80, 42), (30, 8), 10), 80, -1)
+    cv2.line(img, (55, 40), (65, 41), 165, 3)  # ... touching by faint fins
+    cv2.ellipse(img, ((60, 12), (26, 6), 0), 90, -1)  # a lone fish with a faint tail
+    cv2.line(img, (73, 12), (90, 12), 170, 2)
+    diff = contrast(img, bg, "dark")
+    mask = foreground_mask(img, bg, 25, "dark")
+    labels, blobs = find_blobs(mask, 15)
+    assert len(blobs) == 2
+    single = float(blobs["area"].min())
+    lab2, b2 = split_blobs(diff, labels, blobs, 25, 1.5 * single, 15)
+    assert len(b2) == 3
+    assert (lab2 > 0).sum() == (labels > 0).sum()  # every pixel kept
+    xy = b2[["x", "y"]].to_numpy()
+    for want in ((40, 40), (80, 42)):
+        assert np.min(np.hypot(*(xy - want).T)) < 3.0
+    # the lone fish is not cut into body and tail, even when tried
+    lab3, b3 = split_blobs(diff, labels, blobs, 25, 1.0, 15)
+    assert len(b3) == 3

@@ -1,0 +1,75 @@
+"""Tests of zf3d.stitch: tracklets, link costs and relinking across a merge."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from zf3d.errors import Zf3dError
+from zf3d.stitch import params_with_defaults, stitch, tracklet_labels
+
+MERGE = range(12, 19)  # frames in which the two fish share one blob
+
+
+def _crossing(swap: bool) -> tuple[pd.DataFrame, np.ndarray]:
+    """Two fish crossing at an angle; the filter's ids optionally swapped after the merge.
+
+    Returns the track table and the true positions, shape (frames, 2, 2).
+    """
+    t = np.arange(31, dtype=float)
+    a = np.stack([10 + 3.0 * t, 50 + 1.0 * t], axis=1)
+    b = np.stack([100 - 3.0 * t, 50 + 1.0 * t + 0.2 * (t - 15)], axis=1)
+    truth = np.stack([a, b], axis=1)
+    rows = []
+    for f in range(t.size):
+        merged = f in MERGE
+        for i in range(2):
+            pid = 1 - i if swap and f > MERGE[-1] else i
+            x, y = truth[f, i]
+            if merged:  # the filter's estimate inside a merge is rough
+                x, y = truth[f].mean(axis=0) + (i - 0.5) * np.array([2.0, 0.0])
+                pid = 1 - i if swap else i
+            rows.append((f, pid, x, y, 20.0, 5.0, 0.0, 2 if merged else 1, False))
+    cols = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting"]
+    return pd.DataFrame(rows, columns=cols), truth
+
+
+def _id_at(df, f, xy):
+    g = df[df.frame == f]
+    return int(g.iloc[np.argmin(np.hypot(g.x - xy[0], g.y - xy[1]))]["id"])
+
+
+def test_tracklet_labels_split_at_merges():
+    df, _ = _crossing(False)
+    lab = tracklet_labels(df)
+    assert (lab[df["n_in_blob"].to_numpy() == 2] == -1).all()
+    assert len(np.unique(lab[lab >= 0])) == 4  # two fish, before and after the merge
+
+
+def test_stitch_undoes_a_swap_at_separation():
+    df, truth = _crossing(swap=True)
+    assert _id_at(df, 5, truth[5, 0]) != _id_at(df, 25, truth[25, 0])  # the filter's swap
+    out = stitch(df)
+    for i in range(2):
+        assert _id_at(out, 5, truth[5, i]) == _id_at(out, 25, truth[25, i])
+    assert len(out) == len(df)
+    assert (out.groupby("frame")["id"].apply(sorted).map(tuple) == (0, 1)).all()
+    # rows inside the merge follow the interpolation of their chain
+    assert _id_at(out, 13, truth[13, 0]) == _id_at(out, 5, truth[5, 0])
+
+
+def test_stitch_keeps_a_right_decision_and_can_be_disabled():
+    df, _ = _crossing(swap=False)
+    out = stitch(df)
+    merged = df.sort_values(["frame", "id"]).reset_index(drop=True)
+    pd.testing.assert_frame_equal(out[out.n_in_blob == 1], merged[merged.n_in_blob == 1])
+    swapped, _ = _crossing(swap=True)
+    same = stitch(swapped, {"enabled": False})
+    assert (same["id"].to_numpy() == swapped.sort_values(["frame", "id"])["id"].to_numpy()).all()
+
+
+def test_stitch_params():
+    assert params_with_defaults(None)["enabled"] is True
+    with pytest.raises(Zf3dError, match="max_gap_frames"):
+        params_with_defaults({"max_gap_frames": 0})
+    with pytest.raises(Zf3dError, match="unknown"):
+        params_with_defaults({"gap": 3})

@@ -1,0 +1,367 @@
+"""Offline identity stitching of 2D tracks across merges (forward and backward motion).
+
+The particle filter decides identities online, when fish separate, from the particles it has
+then. Offline, the motion after the separation is known too. This module cuts each fish's
+track into *tracklets*, the runs of frames where the fish is alone in its blob, and
+re-decides which tracklet continues which after every merge, with both motion directions:
+
+1. **Tracklets**: maximal runs of consecutive rows of one id with ``n_in_blob == 1`` and
+   ``coasting`` False.
+2. **Motion statistics** from the tracklets themselves: the per-axis robust spread of the
+   second difference of position (``sigma_a``, px/frame^2) and the largest plausible step.
+3. **Link costs** between the end of tracklet A (frame ``t_e``, position ``p_e``, velocity
+   ``v_e``) and the start of tracklet B (``t_s > t_e``, ``p_s``, ``v_s``), gap ``g = t_s -
+   t_e``: the Gaussian negative log-likelihood of B's start under A's constant-velocity
+   extrapolation, plus that of A's end under B's backward extrapolation, with a variance
+   that grows with the gap as for white-noise acceleration, ``sigma_p^2 + sigma_v^2 g^2 +
+   sigma_a^2 g^3 / 3``; plus a body-length term. The link the filter made (same id) gets
+   ``pf_bonus``, so the filter's decision stands unless the motion says otherwise.
+4. **Assignment**: every tracklet end that is not its id's last links to exactly one
+   tracklet start that is not its id's first, by a minimum-weight full bipartite matching
+   (:func:`scipy.sparse.csgraph.min_weight_full_bipartite_matching`, sparse because of the
+   gates; the filter's own links are always feasible, so a full matching exists). Chains of
+   linked tracklets are the new identities: exactly as many as the filter had.
+5. **Gap rows**: in frames where a fish is in a merged blob, the filter's rows of the merged
+   fish are shared among the chains in a gap by a Hungarian assignment on the distance to
+   each chain's cubic Hermite interpolation across its gap.
+
+Units: px and frames. Tables in and out have the columns of :func:`zf3d.track2d.track`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+
+from zf3d.errors import Zf3dError
+
+log = logging.getLogger(__name__)
+
+DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 1.0}
+
+VELOCITY_FRAMES = 4  # frames at a tracklet end used for its velocity
+SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
+GATE_MARGIN_PX = 10.0  # slack of the speed gate, px
+CONTINUITY_PX = 3.0  # gap rows: bonus (as a distance) for keeping the previous frame's row
+
+
+def params_with_defaults(params: dict | None) -> dict:
+    """The ``track2d.stitch`` parameters with defaults, checked.
+
+    Raises
+    ------
+    Zf3dError
+        Unknown key or out-of-range value.
+    """
+    p = {**DEFAULTS, **(params or {})}
+    unknown = sorted(set(p) - set(DEFAULTS))
+    if unknown:
+        raise Zf3dError(
+            f"track2d.stitch: unknown key(s) {', '.join(unknown)}; known: {', '.join(DEFAULTS)}"
+        )
+    if not isinstance(p["enabled"], bool):
+        raise Zf3dError(f"track2d.stitch.enabled = {p['enabled']!r}: must be true or false")
+    if int(p["max_gap_frames"]) < 1:
+        raise Zf3dError(f"track2d.stitch.max_gap_frames = {p['max_gap_frames']!r}: must be >= 1")
+    if float(p["pf_bonus"]) < 0:
+        raise Zf3dError(f"track2d.stitch.pf_bonus = {p['pf_bonus']!r}: must be >= 0")
+    return p
+
+
+def confident(df: pd.DataFrame) -> np.ndarray:
+    """Rows where the fish is alone in its blob (``n_in_blob == 1``, not coasting), shape (n,)."""
+    return (df["n_in_blob"].to_numpy() == 1) & ~df["coasting"].to_numpy(bool)
+
+
+def tracklet_labels(df: pd.DataFrame) -> np.ndarray:
+    """Tracklet number of every row (runs of confident consecutive frames per id), -1 elsewhere.
+
+    Parameters
+    ----------
+    df : DataFrame
+        ``frame, id, n_in_blob, coasting``; any row order.
+
+    Returns
+    -------
+    ndarray, shape (len(df),), int
+        Tracklets are numbered 0.. in (id, frame) order.
+    """
+    order = np.lexsort((df["frame"].to_numpy(), df["id"].to_numpy()))
+    conf = confident(df)[order]
+    fid = df["id"].to_numpy()[order]
+    frm = df["frame"].to_numpy()[order]
+    new = conf.copy()
+    new[1:] &= ~(conf[:-1] & (fid[1:] == fid[:-1]) & (frm[1:] == frm[:-1] + 1))
+    lab_sorted = np.where(conf, np.cumsum(new) - 1, -1)
+    out = np.empty_like(lab_sorted)
+    out[order] = lab_sorted
+    return out
+
+
+def _tracklet_table(df: pd.DataFrame, lab: np.ndarray) -> pd.DataFrame:
+    """One row per tracklet: id, first and last frame, end positions and velocities."""
+    d = df.assign(seg=lab)[lab >= 0].sort_values(["seg", "frame"])
+    g = d.groupby("seg", sort=True)
+    first, last = g.head(VELOCITY_FRAMES), g.tail(VELOCITY_FRAMES)
+    tab = pd.DataFrame(
+        {
+            "id": g["id"].first(),
+            "t0": g["frame"].first(),
+            "t1": g["frame"].last(),
+            "x0": g["x"].first(),
+            "y0": g["y"].first(),
+            "x1": g["x"].last(),
+            "y1": g["y"].last(),
+            "major": g["major"].median(),
+            "n": g.size(),
+        }
+    )
+    for name, part, sign in (("0", first, 1.0), ("1", last, 1.0)):
+        pg = part.groupby("seg")
+        span = (pg["frame"].last() - pg["frame"].first()).to_numpy(float)
+        dx = (pg["x"].last() - pg["x"].first()).to_numpy(float)
+        dy = (pg["y"].last() - pg["y"].first()).to_numpy(float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tab["vx" + name] = np.where(span > 0, sign * dx / span, 0.0)
+            tab["vy" + name] = np.where(span > 0, sign * dy / span, 0.0)
+    return tab
+
+
+def motion_statistics(df: pd.DataFrame, lab: np.ndarray) -> dict:
+    """Motion spread of the confident runs, for the link costs.
+
+    Returns
+    -------
+    dict
+        ``sigma_a`` (robust per-axis std of the second difference of position, px/frame^2),
+        ``speed`` (median step, px/frame), ``max_step`` (99.5th percentile step, px/frame),
+        ``sigma_major`` (robust std of the body length about its tracklet median, px).
+    """
+    d = df.assign(seg=lab)[lab >= 0].sort_values(["seg", "frame"])
+    seg = d["seg"].to_numpy()
+    p = d[["x", "y"]].to_numpy(float)
+    same1 = seg[1:] == seg[:-1]
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)[same1]
+    same2 = same1[1:] & same1[:-1]
+    acc = (p[2:] - 2.0 * p[1:-1] + p[:-2])[same2].ravel()
+    major = d["major"].to_numpy(float)
+    dev = major - d.groupby("seg")["major"].transform("median").to_numpy(float)
+    dev = dev[np.isfinite(dev)]
+
+    def mad(v: np.ndarray, floor: float) -> float:
+        return max(1.4826 * float(np.median(np.abs(v))), floor) if v.size else floor
+
+    return {
+        "sigma_a": mad(acc, 0.3),
+        "speed": float(np.median(step)) if step.size else 1.0,
+        "max_step": float(np.percentile(step, 99.5)) if step.size else 20.0,
+        "sigma_major": mad(dev, 1.0),
+    }
+
+
+def link_costs(
+    ends: pd.DataFrame, starts: pd.DataFrame, stats: dict, max_gap: int, pf_bonus: float
+) -> coo_matrix:
+    """Sparse costs of linking tracklet ends (rows) to tracklet starts (columns).
+
+    Parameters
+    ----------
+    ends, starts : DataFrame
+        Rows of the tracklet table (``id, t0, t1, x0, y0, x1, y1, vx0, vy0, vx1, vy1, major,
+        n``).
+    stats : dict
+        From :func:`motion_statistics`.
+    max_gap : int
+        Largest gap ``t_s - t_e`` considered, frames.
+    pf_bonus : float
+        Cost reduction of the filter's own link (same id), nats.
+
+    Returns
+    -------
+    scipy.sparse.coo_matrix, shape (len(ends), len(starts))
+        Positive costs; absent entries are infeasible links.
+    """
+    te = ends["t1"].to_numpy(float)[:, None]
+    ts = starts["t0"].to_numpy(float)[None, :]
+    g = ts - te
+    pe = ends[["x1", "y1"]].to_numpy(float)[:, None, :]
+    ve = ends[["vx1", "vy1"]].to_numpy(float)[:, None, :]
+    ps = starts[["x0", "y0"]].to_numpy(float)[None, :, :]
+    vs = starts[["vx0", "vy0"]].to_numpy(float)[None, :, :]
+    same = ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]
+    dist = np.linalg.norm(ps - pe, axis=-1)
+    feasible = (g >= 1) & (g <= max_gap) & (dist <= stats["max_step"] * 1.5 * g + GATE_MARGIN_PX)
+    feasible |= same & (g >= 1)  # the filter's own link is always a candidate
+    gg = np.maximum(g, 1.0)[..., None]
+    sa = stats["sigma_a"]
+    # velocity uncertainty: a one-frame tracklet has no velocity, only the typical speed
+    sv_e = np.where(ends["n"].to_numpy() >= 2, sa, stats["speed"])[:, None]
+    sv_s = np.where(starts["n"].to_numpy() >= 2, sa, stats["speed"])[None, :]
+    var_e = SIGMA_P_PX**2 + (sv_e * gg[..., 0]) ** 2 + sa**2 * gg[..., 0] ** 3 / 3.0
+    var_s = SIGMA_P_PX**2 + (sv_s * gg[..., 0]) ** 2 + sa**2 * gg[..., 0] ** 3 / 3.0
+    r_f = ps - (pe + ve * gg)
+    r_b = pe - (ps - vs * gg)
+    cost = (
+        0.5 * (r_f**2).sum(-1) / var_e
+        + np.log(var_e)
+        + 0.5 * (r_b**2).sum(-1) / var_s
+        + np.log(var_s)
+    )
+    dm = ends["major"].to_numpy(float)[:, None] - starts["major"].to_numpy(float)[None, :]
+    cost += np.where(np.isfinite(dm), 0.25 * (dm / stats["sigma_major"]) ** 2, 0.0)
+    cost -= np.where(same, pf_bonus, 0.0)
+    rows, cols = np.nonzero(feasible)
+    c = cost[rows, cols]
+    c = c - c.min() + 1.0 if c.size else c  # the matcher treats 0 as "no edge"
+    return coo_matrix((c, (rows, cols)), shape=g.shape)
+
+
+def _hermite(p0, v0, p1, v1, t0, t1, t):
+    """Cubic Hermite positions at frames ``t`` (shape (k,)) between two tracklet ends."""
+    span = float(t1 - t0)
+    s = ((t - t0) / span)[:, None]
+    m0, m1 = v0 * span, v1 * span
+    # a long gap would overshoot with the full tangents: cap them at the chord length
+    chord = max(float(np.linalg.norm(p1 - p0)), 1.0)
+    m0 = m0 * min(1.0, chord / max(float(np.linalg.norm(m0)), 1e-9))
+    m1 = m1 * min(1.0, chord / max(float(np.linalg.norm(m1)), 1e-9))
+    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+
+
+def stitch(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
+    """Re-decide identities across merges of a 2D track table.
+
+    Parameters
+    ----------
+    df : DataFrame
+        Output of :func:`zf3d.track2d.track`: ``frame, id, x, y, major, minor, angle,
+        n_in_blob, coasting``, one row per fish and frame.
+    params : dict, optional
+        ``enabled`` (bool), ``max_gap_frames`` (int, frames), ``pf_bonus`` (nats); see
+        :data:`DEFAULTS`.
+
+    Returns
+    -------
+    DataFrame
+        The same rows (and columns) with ``id`` changed where the motion across a merge
+        favours another continuation; the same set of ids. Rows are sorted by frame, id.
+    """
+    p = params_with_defaults(params)
+    df = df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
+    if not p["enabled"] or df.empty:
+        return df
+    lab = tracklet_labels(df)
+    if lab.max(initial=-1) < 0:
+        return df
+    tab = _tracklet_table(df, lab)
+    stats = motion_statistics(df, lab)
+    first_of_id = tab.groupby("id")["t0"].transform("min") == tab["t0"]
+    last_of_id = tab.groupby("id")["t1"].transform("max") == tab["t1"]
+    ends, starts = tab[~last_of_id], tab[~first_of_id]
+    nxt = pd.Series(-1, index=tab.index)
+    if len(ends):
+        cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), float(p["pf_bonus"]))
+        r, c = min_weight_full_bipartite_matching(cost.tocsr())
+        nxt.loc[ends.index[r]] = starts.index[c]
+        changed = int((ends["id"].to_numpy()[r] != starts["id"].to_numpy()[c]).sum())
+        log.info(
+            "stitch: %d tracklets, %d links, %d changed from the filter's "
+            "(sigma_a %.2f px/frame^2, max step %.1f px/frame)",
+            len(tab),
+            len(ends),
+            changed,
+            stats["sigma_a"],
+            stats["max_step"],
+        )
+    # chains: follow the links from each id's first tracklet; the chain keeps that id
+    chain_of = pd.Series(-1, index=tab.index)
+    chains: dict[int, list[int]] = {}
+    for head in tab.index[first_of_id]:
+        cid = int(tab.at[head, "id"])
+        seq, k = [], head
+        while k >= 0:
+            seq.append(k)
+            chain_of.at[k] = cid
+            k = int(nxt.at[k])
+        chains[cid] = seq
+    new_id = np.full(len(df), -1, dtype=np.int64)
+    inside = lab >= 0
+    new_id[inside] = chain_of.to_numpy()[np.searchsorted(tab.index.to_numpy(), lab[inside])]
+    new_id = _fill_gaps(df, lab, tab, chains, new_id)
+    out = df.assign(id=new_id)
+    return out.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
+
+
+def _fill_gaps(
+    df: pd.DataFrame,
+    lab: np.ndarray,
+    tab: pd.DataFrame,
+    chains: dict[int, list[int]],
+    new_id: np.ndarray,
+) -> np.ndarray:
+    """Share the rows outside tracklets among the chains outside tracklets, frame by frame."""
+    frames = df["frame"].to_numpy()
+    f0, f1 = int(frames.min()), int(frames.max())
+    ids = sorted(set(df["id"].unique()))
+    expected = {}  # chain id -> (n_frames, 2) expected position, NaN inside its tracklets
+    span = np.arange(f0, f1 + 1)
+    for cid in ids:
+        e = np.full((span.size, 2), np.nan)
+        seq = chains.get(cid, [])
+        if not seq:
+            # never alone in a blob: keep the filter's own rows
+            own = df[df["id"] == cid]
+            e[own["frame"].to_numpy() - f0] = own[["x", "y"]].to_numpy(float)
+        else:
+            rows = tab.loc[seq]
+            t0, t1 = rows["t0"].to_numpy(), rows["t1"].to_numpy()
+            e[: t0[0] - f0] = rows[["x0", "y0"]].to_numpy(float)[0]
+            e[t1[-1] - f0 + 1 :] = rows[["x1", "y1"]].to_numpy(float)[-1]
+            for a, b in zip(seq[:-1], seq[1:], strict=True):
+                ta, tb = int(tab.at[a, "t1"]), int(tab.at[b, "t0"])
+                if tb - ta < 2:
+                    continue
+                t = np.arange(ta + 1, tb)
+                e[t - f0] = _hermite(
+                    tab.loc[a, ["x1", "y1"]].to_numpy(float),
+                    tab.loc[a, ["vx1", "vy1"]].to_numpy(float),
+                    tab.loc[b, ["x0", "y0"]].to_numpy(float),
+                    tab.loc[b, ["vx0", "vy0"]].to_numpy(float),
+                    ta,
+                    tb,
+                    t,
+                )
+            for t_a, t_b in zip(t0, t1, strict=True):
+                e[t_a - f0 : t_b - f0 + 1] = np.nan
+        expected[cid] = e
+    free = np.flatnonzero(lab < 0)
+    if not free.size:
+        return new_id
+    by_frame = pd.Series(free).groupby(frames[free])
+    prev_row_id: dict[int, int] = {}
+    xy = df[["x", "y"]].to_numpy(float)
+    pf_id = df["id"].to_numpy()
+    for f, idx in by_frame:
+        rows = idx.to_numpy()
+        want = [c for c in ids if np.isfinite(expected[c][f - f0, 0])]
+        if len(want) != rows.size:
+            raise Zf3dError(
+                f"stitch: frame {f} has {rows.size} rows outside tracklets for "
+                f"{len(want)} chains (the table must have one row per fish and frame)"
+            )
+        ex = np.stack([expected[c][f - f0] for c in want])
+        cost = np.linalg.norm(xy[rows][None, :, :] - ex[:, None, :], axis=-1)
+        keep = np.array([[prev_row_id.get(c) == pf_id[r] for r in rows] for c in want])
+        cost -= CONTINUITY_PX * keep
+        ci, ri = linear_sum_assignment(cost)
+        for a, b in zip(ci, ri, strict=True):
+            new_id[rows[b]] = want[a]
+            prev_row_id[want[a]] = pf_id[rows[b]]
+    return new_id
