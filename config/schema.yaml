@@ -49,6 +49,7 @@ properties:
       theta_mix: {type: number, minimum: 0, maximum: 1, default: 0.5, description: Weight of the narrow turning Gaussian.}
       turn_decay: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "Attenuation constant d of eq. (6)."}
       motion_model: {enum: [hybrid, uniform], default: hybrid, description: "Particle motion model: hybrid = third-order step model and attenuated turning (paper eq. 3-7); uniform = constant velocity, the last step along the last head direction (the paper's Fig. 5 comparison)."}
+      detection_size_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "External detections (detections/<view>.csv, one view): diameter of the disc that stands for a point without major/minor/angle, px."}
       split_blobs: {type: boolean, default: true, description: "Split a blob of touching fish at higher contrast thresholds into one piece per dark body core."}
       stitch:
         type: object
@@ -58,7 +59,7 @@ properties:
         properties:
           enabled: {type: boolean, default: true}
           max_gap_frames: {type: integer, minimum: 1, default: 300, description: "Longest merge across which tracklets may be relinked, frames."}
-          pf_bonus: {type: number, minimum: 0, default: 1.0, description: "Cost reduction of the particle filter's own link, nats (its decision stands unless the motion disagrees by more)."}
+          pf_bonus: {type: number, minimum: 0, default: 3.0, description: "Cost reduction of the particle filter's own link, nats (its decision stands unless the motion disagrees by more)."}
   fuse3d:
     type: object
     default: {}

@@ -199,10 +199,26 @@ def cmd_track2d(a) -> None:
     path = exp.video(a.view)
     out = Path(a.out) / "tracks2d" / f"{a.view}.csv"
     if path is None:
-        # External detections, not linked in 2D: identities come from the 3D linker.
         det = read_table(exp.detections(a.view), ["frame", "x", "y"])
-        write_table(track2d.unlinked_detections(det), out)
-        log.info("%s: %d external detections (unlinked, id -1) -> %s", a.view, len(det), out)
+        if len(exp.views) > 1:
+            # Several views: the 3D linker gives the identities, on unlinked candidates.
+            write_table(track2d.unlinked_detections(det), out)
+            log.info("%s: %d external detections (unlinked, id -1) -> %s", a.view, len(det), out)
+            return
+        # One view: the particle filter links the detections (point likelihood).
+        t0 = time.perf_counter()
+        tracks = track2d.track_detections(det, exp.fish, _params(a.params))
+        write_table(tracks, out)
+        n_t = int(det["frame"].max()) + 1
+        log.info(
+            "%s: %d external detections, %d frames, %d fish, %.1f frames/s -> %s",
+            a.view,
+            len(det),
+            n_t,
+            exp.fish,
+            n_t / (time.perf_counter() - t0),
+            out,
+        )
         return
     _check_frame_counts(exp)
     src = FrameSource(path)

@@ -42,7 +42,7 @@ from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
-DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 1.0}
+DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 3.0}
 
 VELOCITY_FRAMES = 4  # frames at a tracklet end used for its velocity
 SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
@@ -193,10 +193,13 @@ def link_costs(
     ve = ends[["vx1", "vy1"]].to_numpy(float)[:, None, :]
     ps = starts[["x0", "y0"]].to_numpy(float)[None, :, :]
     vs = starts[["vx0", "vy0"]].to_numpy(float)[None, :, :]
-    same = ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]
+    # the filter's own link: the same id's next tracklet (tracklets are numbered by id, frame)
+    same = (ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]) & (
+        ends.index.to_numpy()[:, None] + 1 == starts.index.to_numpy()[None, :]
+    )
     dist = np.linalg.norm(ps - pe, axis=-1)
     feasible = (g >= 1) & (g <= max_gap) & (dist <= stats["max_step"] * 1.5 * g + GATE_MARGIN_PX)
-    feasible |= same & (g >= 1)  # the filter's own link is always a candidate
+    feasible |= same  # the filter's own link is always a candidate
     gg = np.maximum(g, 1.0)[..., None]
     sa = stats["sigma_a"]
     # velocity uncertainty: a one-frame tracklet has no velocity, only the typical speed
@@ -306,62 +309,84 @@ def _fill_gaps(
     chains: dict[int, list[int]],
     new_id: np.ndarray,
 ) -> np.ndarray:
-    """Share the rows outside tracklets among the chains outside tracklets, frame by frame."""
+    """Give the rows outside tracklets to the chains outside tracklets, frame by frame.
+
+    Where a chain's link is the filter's own (same id on both sides of the gap), and before
+    its first or after its last tracklet, the chain keeps the filter's rows of that id. The
+    rows left over go to the chains whose link was changed, by a Hungarian assignment on the
+    distance to each chain's Hermite interpolation across its gap.
+    """
     frames = df["frame"].to_numpy()
     f0, f1 = int(frames.min()), int(frames.max())
+    n_t = f1 - f0 + 1
     ids = sorted(set(df["id"].unique()))
-    expected = {}  # chain id -> (n_frames, 2) expected position, NaN inside its tracklets
-    span = np.arange(f0, f1 + 1)
+    claim = {}  # chain -> (n_t,) filter id whose rows it keeps; -1 interpolated; -2 in tracklet
+    expected = {}  # chain -> (n_t, 2) interpolated position where claim == -1
     for cid in ids:
-        e = np.full((span.size, 2), np.nan)
+        c = np.full(n_t, cid, dtype=np.int64)
+        e = np.full((n_t, 2), np.nan)
         seq = chains.get(cid, [])
-        if not seq:
-            # never alone in a blob: keep the filter's own rows
-            own = df[df["id"] == cid]
-            e[own["frame"].to_numpy() - f0] = own[["x", "y"]].to_numpy(float)
-        else:
+        if seq:
             rows = tab.loc[seq]
-            t0, t1 = rows["t0"].to_numpy(), rows["t1"].to_numpy()
-            e[: t0[0] - f0] = rows[["x0", "y0"]].to_numpy(float)[0]
-            e[t1[-1] - f0 + 1 :] = rows[["x1", "y1"]].to_numpy(float)[-1]
+            c[: int(rows["t0"].iloc[0]) - f0] = int(rows["id"].iloc[0])
+            c[int(rows["t1"].iloc[-1]) - f0 + 1 :] = int(rows["id"].iloc[-1])
             for a, b in zip(seq[:-1], seq[1:], strict=True):
                 ta, tb = int(tab.at[a, "t1"]), int(tab.at[b, "t0"])
                 if tb - ta < 2:
                     continue
-                t = np.arange(ta + 1, tb)
-                e[t - f0] = _hermite(
+                gap = slice(ta + 1 - f0, tb - f0)
+                if b == a + 1 and tab.at[a, "id"] == tab.at[b, "id"]:  # the filter's link
+                    c[gap] = int(tab.at[a, "id"])
+                    continue
+                c[gap] = -1
+                e[gap] = _hermite(
                     tab.loc[a, ["x1", "y1"]].to_numpy(float),
                     tab.loc[a, ["vx1", "vy1"]].to_numpy(float),
                     tab.loc[b, ["x0", "y0"]].to_numpy(float),
                     tab.loc[b, ["vx0", "vy0"]].to_numpy(float),
                     ta,
                     tb,
-                    t,
+                    np.arange(ta + 1, tb),
                 )
-            for t_a, t_b in zip(t0, t1, strict=True):
-                e[t_a - f0 : t_b - f0 + 1] = np.nan
-        expected[cid] = e
+            for t_a, t_b in zip(rows["t0"], rows["t1"], strict=True):
+                c[int(t_a) - f0 : int(t_b) - f0 + 1] = -2
+        claim[cid], expected[cid] = c, e
     free = np.flatnonzero(lab < 0)
     if not free.size:
         return new_id
-    by_frame = pd.Series(free).groupby(frames[free])
-    prev_row_id: dict[int, int] = {}
     xy = df[["x", "y"]].to_numpy(float)
     pf_id = df["id"].to_numpy()
-    for f, idx in by_frame:
+    prev_row_id: dict[int, int] = {}
+    for f, idx in pd.Series(free).groupby(frames[free]):
         rows = idx.to_numpy()
-        want = [c for c in ids if np.isfinite(expected[c][f - f0, 0])]
-        if len(want) != rows.size:
+        row_of = {int(pf_id[r]): r for r in rows}
+        k = f - f0
+        keep = [(cid, claim[cid][k]) for cid in ids if claim[cid][k] >= 0]
+        interp = [cid for cid in ids if claim[cid][k] == -1]
+        used = set()
+        for cid, src in keep:
+            r = row_of.get(int(src))
+            if r is None or r in used:
+                raise Zf3dError(
+                    f"stitch: frame {f}: no free row of id {src} for chain {cid} (the table "
+                    "must have one row per fish and frame)"
+                )
+            new_id[r] = cid
+            used.add(r)
+        left = np.array([r for r in rows if r not in used], dtype=np.int64)
+        if left.size != len(interp):
             raise Zf3dError(
-                f"stitch: frame {f} has {rows.size} rows outside tracklets for "
-                f"{len(want)} chains (the table must have one row per fish and frame)"
+                f"stitch: frame {f} has {left.size} rows for {len(interp)} relinked chains "
+                "(the table must have one row per fish and frame)"
             )
-        ex = np.stack([expected[c][f - f0] for c in want])
-        cost = np.linalg.norm(xy[rows][None, :, :] - ex[:, None, :], axis=-1)
-        keep = np.array([[prev_row_id.get(c) == pf_id[r] for r in rows] for c in want])
-        cost -= CONTINUITY_PX * keep
+        if not interp:
+            continue
+        ex = np.stack([expected[cid][k] for cid in interp])
+        cost = np.linalg.norm(xy[left][None, :, :] - ex[:, None, :], axis=-1)
+        same = np.array([[prev_row_id.get(cid) == pf_id[r] for r in left] for cid in interp])
+        cost -= CONTINUITY_PX * same
         ci, ri = linear_sum_assignment(cost)
         for a, b in zip(ci, ri, strict=True):
-            new_id[rows[b]] = want[a]
-            prev_row_id[want[a]] = pf_id[rows[b]]
+            new_id[left[b]] = interp[a]
+            prev_row_id[interp[a]] = int(pf_id[left[b]])
     return new_id

@@ -32,7 +32,7 @@ from __future__ import annotations
 import copy
 import itertools
 import logging
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 import pandas as pd
@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from zf3d import stitch as stitching
 from zf3d.detect import (
+    blob_table,
     contrast,
     estimate_background,
     find_blobs,
@@ -66,6 +67,7 @@ DEFAULTS: dict = {
     "turn_decay": 0.5,
     "motion_model": "hybrid",
     "split_blobs": True,
+    "detection_size_px": 12.0,
     "stitch": dict(stitching.DEFAULTS),
 }
 
@@ -127,6 +129,7 @@ def params_with_defaults(params: dict | None) -> dict:
         ("turn_decay", 0 <= float(p["turn_decay"]) <= 1, "in [0, 1]"),
         ("motion_model", p["motion_model"] in MOTION_MODELS, "hybrid or uniform"),
         ("split_blobs", isinstance(p["split_blobs"], bool), "true or false"),
+        ("detection_size_px", float(p["detection_size_px"]) > 0, "> 0"),
         ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
     ]
     for key, ok, want in checks:
@@ -790,7 +793,13 @@ class ParticleTracker:
         short = self.hist_len < self.HIST
         step_mean = np.where(short, 0.0, step_mean)
         turn_mean = np.where(self.hist_len < 2, 0.0, turn_mean)
-        broad = np.maximum(2.0 * p["sigma_v_px"], 0.5 * self.a) * (1.0 + self.coast_count)
+        # A fish seen a moment ago (history restarting after a merge) moves about one
+        # step; a lost fish may be anywhere near, the longer the farther.
+        broad = np.where(
+            self.coast_count > 0,
+            np.maximum(2.0 * p["sigma_v_px"], 0.5 * self.a) * (1.0 + self.coast_count),
+            2.0 * p["sigma_v_px"],
+        )
         self.pos, self.delta = predict(
             self.pos, self.delta, step_mean, turn_mean, p, rng, broad, short, BROAD_FRACTION
         )
@@ -988,15 +997,15 @@ def track(
         if pol == "auto":
             pol = polarity(sample, background)
     background = np.asarray(background, dtype=np.float32)
-    cols: dict[str, list] = {c: [] for c in OUTPUT_COLUMNS}
 
-    def emit(t: int, out: dict) -> None:
-        cols["frame"].append(np.full(tracker.n, t))
-        cols["id"].append(np.arange(tracker.n))
-        for c in OUTPUT_COLUMNS[2:]:
-            cols[c].append(np.asarray(out[c]))
-
-    def detect(frame: np.ndarray) -> tuple[np.ndarray, pd.DataFrame]:
+    def detect(t: int, frame: np.ndarray) -> tuple[np.ndarray, pd.DataFrame]:
+        nonlocal pol
+        frame = np.asarray(frame)
+        if frame.ndim != 2:
+            raise Zf3dError(f"frame {t}: expected a grey image (height, width), got {frame.shape}")
+        if pol == "auto":
+            pol = polarity(frame, background)
+            log.info("fish polarity: %s", pol)
         diff = contrast(frame, background, pol)
         labels, blobs = find_blobs(mask_from_contrast(diff, p["threshold"]), p["min_area_px"])
         if p["split_blobs"] and len(blobs):
@@ -1006,20 +1015,29 @@ def track(
             )
         return labels, blobs
 
+    observations = (detect(t, f) for t, f in enumerate(frames))
+    return _run(tracker, observations, p, n_frames)
+
+
+def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) -> pd.DataFrame:
+    """Run the filter over ``(labels, blobs)`` per frame; backward pass; stitching."""
+    cols: dict[str, list] = {c: [] for c in OUTPUT_COLUMNS}
+
+    def emit(t: int, out: dict) -> None:
+        cols["frame"].append(np.full(tracker.n, t))
+        cols["id"].append(np.arange(tracker.n))
+        for c in OUTPUT_COLUMNS[2:]:
+            cols[c].append(np.asarray(out[c]))
+
     seen = 0
     # Frames before the first one that shows n_fish fish (fish merged at the start) are
     # kept (as sparse labels) and tracked backwards from that frame afterwards, so they get
     # rows too.
     early: list[tuple[int, tuple]] = []
     backward: ParticleTracker | None = None
-    for t, frame in enumerate(tqdm(frames, total=n_frames, desc="track2d", disable=None)):
-        frame = np.asarray(frame)
-        if frame.ndim != 2:
-            raise Zf3dError(f"frame {t}: expected a grey image (height, width), got {frame.shape}")
-        if pol == "auto":
-            pol = polarity(frame, background)
-            log.info("fish polarity: %s", pol)
-        labels, blobs = detect(frame)
+    for t, (labels, blobs) in enumerate(
+        tqdm(observations, total=n_frames, desc="track2d", disable=None)
+    ):
         out = tracker.update(labels, blobs)
         seen += 1
         if out is None:
@@ -1038,7 +1056,7 @@ def track(
             emit(t, backward.update(labels, blobs))
     if not cols["frame"]:
         raise Zf3dError(
-            f"track: no frame of {seen} showed {n_fish} fish (blobs too few or too small); "
+            f"track: no frame of {seen} showed {tracker.n} fish (blobs too few or too small); "
             "check n_fish, track2d.threshold, track2d.polarity and track2d.min_area_px"
         )
     df = pd.DataFrame({c: np.concatenate(v) for c, v in cols.items()})
@@ -1048,11 +1066,129 @@ def track(
         df = stitching.stitch(df, p["stitch"])
     log.info(
         "tracked %d fish over %d frames (%.1f %% coasting rows)",
-        n_fish,
+        tracker.n,
         df["frame"].nunique(),
         100.0 * df["coasting"].mean(),
     )
     return df
+
+
+def detection_observations(
+    det: pd.DataFrame, shape: tuple[int, int], size_px: float
+) -> Iterator[tuple[np.ndarray, pd.DataFrame]]:
+    """External detections as the filter's observations: one labelled ellipse per detection.
+
+    Each detection becomes a small blob (its ellipse if the table gives ``major, minor,
+    angle``, else a disc of diameter ``size_px``; an ``occluded`` detection, standing for
+    several fish, has twice the area). A pixel covered by several detections belongs to the
+    one it is nearest to (in the ellipses' own normalised distance), so close detections
+    stay separate blobs. A particle's weight, eq. (8), the fraction of its ellipse on the
+    detection's blob, is then a likelihood that falls off with the particle's distance to
+    the detected point: the point likelihood of the paper's weight for external detectors.
+
+    Parameters
+    ----------
+    det : DataFrame
+        ``frame, x, y`` (px) and optionally ``major, minor`` (full axes, px), ``angle``
+        (deg) and ``occluded`` (0/1). Frames 0..max(frame); frames without rows have no
+        detections.
+    shape : (int, int)
+        Image height and width, px.
+    size_px : float
+        Diameter of a detection without a size, px.
+
+    Yields
+    ------
+    labels : ndarray, shape (h, w), int32
+    blobs : DataFrame
+        As :func:`zf3d.detect.find_blobs`, with ``x, y`` the detected points.
+    """
+    h, w = shape
+    has_shape = all(c in det for c in ("major", "minor", "angle"))
+    by_frame = dict(tuple(det.groupby("frame")))
+    n_frames = int(det["frame"].max()) + 1 if len(det) else 0
+    for t in range(n_frames):
+        g = by_frame.get(t)
+        labels = np.zeros((h, w), dtype=np.int32)
+        best = np.full((h, w), np.inf, dtype=np.float32)
+        rows = []
+        for r in [] if g is None else g.itertuples(index=False):
+            x, y = float(r.x), float(r.y)
+            if has_shape and np.isfinite([r.major, r.minor, r.angle]).all():
+                a, b, ang = float(r.major), float(r.minor), float(r.angle)
+            else:
+                a, b, ang = size_px, size_px, 0.0
+            if getattr(r, "occluded", 0):
+                a, b = a * np.sqrt(2.0), b * np.sqrt(2.0)
+            half = 0.5 * max(a, b) + 1
+            x0, x1 = max(int(x - half), 0), min(int(x + half) + 2, w)
+            y0, y1 = max(int(y - half), 0), min(int(y + half) + 2, h)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            th = np.radians(ang)
+            u = (np.cos(th) * (xx - x) + np.sin(th) * (yy - y)) / max(0.5 * a, 0.5)
+            v = (-np.sin(th) * (xx - x) + np.cos(th) * (yy - y)) / max(0.5 * b, 0.5)
+            d = u * u + v * v
+            win = (d <= 1.0) & (d < best[y0:y1, x0:x1])
+            best[y0:y1, x0:x1][win] = d[win]
+            labels[y0:y1, x0:x1][win] = len(rows) + 1
+            rows.append((x, y, a, b, ang))
+        # a detection whose pixels all went to nearer ones is dropped; labels stay 1..k
+        present = np.unique(labels[labels > 0])
+        remap = np.zeros(len(rows) + 1, dtype=np.int32)
+        remap[present] = np.arange(1, present.size + 1, dtype=np.int32)
+        labels = remap[labels]
+        blobs = blob_table(labels, int(present.size))
+        if present.size:
+            # the detected points and shapes, not the centroids of the drawn pixels
+            arr = np.asarray(rows, dtype=np.float64)[present - 1]
+            blobs = blobs.assign(
+                x=arr[:, 0], y=arr[:, 1], major=arr[:, 2], minor=arr[:, 3], angle=arr[:, 4]
+            )
+        yield labels, blobs
+
+
+def track_detections(
+    det: pd.DataFrame,
+    n_fish: int,
+    params: dict,
+    shape: tuple[int, int] | None = None,
+) -> pd.DataFrame:
+    """Track ``n_fish`` fish through external detections (DeepLabCut, SLEAP, YOLO, ...).
+
+    The same filter, joint assignment and stitching as for video, on the observations of
+    :func:`detection_observations` (a point likelihood); ``rng = default_rng(params["seed"])``.
+
+    Parameters
+    ----------
+    det : DataFrame
+        ``frame, x, y`` (px), optionally ``major, minor, angle, occluded``.
+    n_fish : int
+    params : dict
+        ``track2d`` parameters; ``detection_size_px`` is the diameter of a point without a
+        size.
+    shape : (int, int), optional
+        Image height and width, px; default: the detections' extent plus a margin.
+
+    Returns
+    -------
+    DataFrame
+        As :func:`track`.
+    """
+    p = params_with_defaults(params)
+    if len(det) == 0:
+        raise Zf3dError("track_detections: the detections table is empty")
+    if shape is None:
+        margin = 2 * p["detection_size_px"]
+        shape = (
+            int(np.ceil(det["y"].max() + margin)),
+            int(np.ceil(det["x"].max() + margin)),
+        )
+    rng = np.random.default_rng(int(p["seed"]))
+    tracker = ParticleTracker(n_fish, p, rng)
+    obs = detection_observations(det, shape, float(p["detection_size_px"]))
+    return _run(tracker, obs, p, int(det["frame"].max()) + 1)
 
 
 def unlinked_detections(det: pd.DataFrame) -> pd.DataFrame:

@@ -107,3 +107,23 @@ def test_cli_evaluate_writes_json(tmp_path, capsys):
     assert rc == 0
     assert "MOTA" in capsys.readouterr().out
     assert json.loads((tmp_path / "m.json").read_text())["mota"] == 1.0
+
+
+def test_cli_mono_detections_are_linked(tmp_path):
+    import pandas as pd
+
+    (tmp_path / "experiment.yaml").write_text("fish: 2\nviews: [top]\n")
+    (tmp_path / "detections").mkdir()
+    t = np.arange(30)
+    det = pd.concat(
+        [
+            pd.DataFrame({"frame": t, "x": 20.0 + 2 * t, "y": 20.0}),
+            pd.DataFrame({"frame": t, "x": 80.0 - 2 * t, "y": 60.0}),
+        ]
+    )
+    det.to_csv(tmp_path / "detections" / "top.csv", index=False)
+    assert main(["track2d", str(tmp_path), "--view", "top", "--out", str(tmp_path / "out")]) == 0
+    out = pd.read_csv(tmp_path / "out" / "tracks2d" / "top.csv")
+    assert sorted(out["id"].unique()) == [0, 1] and (out.groupby("frame").size() == 2).all()
+    # each id stays on its line
+    assert (out.groupby("id")["y"].std() < 1.0).all()

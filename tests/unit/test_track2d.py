@@ -14,6 +14,7 @@ from zf3d.track2d import (
     OUTPUT_COLUMNS,
     assign_blobs,
     blob_scores,
+    detection_observations,
     ellipse_cover,
     ellipse_points,
     head_direction,
@@ -26,6 +27,7 @@ from zf3d.track2d import (
     split_blob,
     systematic_resample,
     track,
+    track_detections,
     track_source,
     unit_disc_points,
     weigh,
@@ -342,3 +344,42 @@ def test_fasttrack_real_data():
     p = pd.DataFrame(pairs, columns=["tid", "rid"])
     major = p.groupby("tid")["rid"].agg(lambda s: s.value_counts().index[0])
     assert (p["rid"] == p["tid"].map(major)).mean() >= 0.7  # measured 0.84 (seed 0)
+
+
+# ----------------------------------------------------------------------------- detections
+
+
+def test_detection_observations_keep_close_points_apart():
+    det = pd.DataFrame(
+        {"frame": [0, 0, 0, 2], "x": [20.0, 27.0, 60.0, 40.0], "y": [30.0, 30.0, 30.0, 10.0]}
+    )
+    det["occluded"] = [0, 0, 1, 0]
+    obs = list(detection_observations(det, (50, 80), 12.0))
+    assert len(obs) == 3  # frames 0..2; frame 1 has no detection
+    labels, blobs = obs[0]
+    assert len(blobs) == 3 and (np.unique(labels[labels > 0]) == [1, 2, 3]).all()
+    np.testing.assert_allclose(blobs[["x", "y"]].to_numpy(), det[["x", "y"]].to_numpy()[:3])
+    # overlapping discs are shared by nearest point; the occluded one has twice the area
+    a = blobs["area"].to_numpy()
+    assert a[0] < np.pi * 36 and abs(a[2] / (np.pi * 72) - 1) < 0.15
+    assert len(obs[1][1]) == 0 and (obs[1][0] == 0).all()
+
+
+def test_track_detections_keeps_identities_through_a_crossing():
+    gt = _fish_positions(60)
+    rng = np.random.default_rng(1)
+    rows = [
+        (f, x + rng.normal(0, 0.5), y + rng.normal(0, 0.5))
+        for f in range(60)
+        for i, (x, y) in enumerate(gt[f])
+        if not (f == 40 and i == 2)  # one missed detection
+    ]
+    det = pd.DataFrame(rows, columns=["frame", "x", "y"])
+    df = track_detections(det, 3, {"detection_size_px": 10.0}, shape=(220, 320))
+    assert (df.groupby("frame").size() == 3).all() and df["frame"].nunique() == 60
+    pos = df.sort_values(["frame", "id"])[["x", "y"]].to_numpy().reshape(60, 3, 2)
+    _, ids = linear_sum_assignment(np.linalg.norm(pos[0][:, None] - gt[0][None], axis=-1).T)
+    err = np.linalg.norm(pos[:, ids] - gt, axis=-1)
+    assert np.median(err) < 1.0 and np.percentile(err, 95) < 4.0  # no swap at the crossing
+    with pytest.raises(Zf3dError, match="empty"):
+        track_detections(det.iloc[:0], 3, {})
