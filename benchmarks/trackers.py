@@ -5,8 +5,14 @@ Trackers:
 - ``zf3d (hybrid)``: :func:`zf3d.track2d.track_source` with the default parameters;
 - ``uniform motion``: the same filter with ``motion_model: uniform`` (constant velocity, no
   third-order step model and no attenuated turning; the paper's Fig. 5 comparison);
+- ``zf3d, online only``: the same without the offline stitching (:mod:`zf3d.stitch`), i.e.
+  the paper's online joint filter alone; ``zf3d + split_blobs``: with
+  :func:`zf3d.detect.split_blobs`;
 - ``Hungarian NN``: :func:`zf3d.baselines.hungarian_nn` on the blobs of
   :func:`zf3d.baselines.detect_source` (same background, threshold and blobs as track2d).
+
+On the synthetic sets, also external point detections (the true 2D positions with 1 px
+noise, 5 % dropped): :func:`zf3d.track2d.track_detections` against Hungarian NN.
 
 Sets: synthetic top views (640 x 512, :func:`zf3d.synth.make_experiment`, mono, no boards)
 with 5 and 10 fish, and the real FastTrack set ``../shared/data/fasttrack`` (14 fish,
@@ -39,16 +45,39 @@ def _runs(src_path: Path, n: int, nn_gate: float):
     from zf3d.io.video import FrameSource
     from zf3d.track2d import track_source
 
-    def pf(model):
-        return lambda: track_source(FrameSource(src_path), n, {"motion_model": model})
+    def pf(**params):
+        return lambda: track_source(FrameSource(src_path), n, params)
 
     def nn():
         return hungarian_nn(detect_source(FrameSource(src_path), {}), n, nn_gate)
 
     return [
-        ("zf3d (hybrid)", pf("hybrid")),
-        ("uniform motion", pf("uniform")),
+        ("zf3d (hybrid)", pf()),
+        ("zf3d, online only (no stitching)", pf(stitch={"enabled": False})),
+        ("zf3d + split_blobs", pf(split_blobs=True)),
+        ("uniform motion", pf(motion_model="uniform")),
         ("Hungarian NN", nn),
+    ]
+
+
+def _detection_runs(gt: pd.DataFrame, n: int, nn_gate: float, seed: int):
+    """Trackers on external point detections: the truth with 1 px noise and 5 % dropped."""
+    import numpy as np
+
+    from zf3d.baselines import hungarian_nn
+    from zf3d.track2d import track_detections
+
+    rng = np.random.default_rng(seed)
+    det = gt.copy()
+    det[["x", "y"]] += rng.normal(0.0, 1.0, (len(det), 2))
+    det = det[rng.random(len(det)) > 0.05][["frame", "x", "y"]].reset_index(drop=True)
+    blobs = [
+        g.assign(label=np.arange(1, len(g) + 1), area=1, major=0.0, minor=0.0, angle=0.0)
+        for _, g in det.groupby("frame")
+    ]
+    return [
+        ("zf3d on points (detection_size_px 12)", lambda: track_detections(det, n, {})),
+        ("Hungarian NN on points", lambda: hungarian_nn(blobs, n, nn_gate)),
     ]
 
 
@@ -98,6 +127,14 @@ def main() -> None:
                 name = f"synthetic {n} fish, {a.frames} frames"
                 rows += _score(
                     name, _runs(exp / "videos" / "top.mp4", n, a.nn_gate), gt, 8.0, "all", a.frames
+                )
+                rows += _score(
+                    f"synthetic {n} fish, point detections",
+                    _detection_runs(gt, n, a.nn_gate, a.seed),
+                    gt,
+                    8.0,
+                    "all",
+                    a.frames,
                 )
     ft = DATA / "fasttrack"
     if (ft / "tracking.txt").is_file():

@@ -66,7 +66,7 @@ DEFAULTS: dict = {
     "theta_mix": 0.5,
     "turn_decay": 0.5,
     "motion_model": "hybrid",
-    "split_blobs": True,
+    "split_blobs": False,
     "detection_size_px": 12.0,
     "stitch": dict(stitching.DEFAULTS),
 }
