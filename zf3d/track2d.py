@@ -793,13 +793,7 @@ class ParticleTracker:
         short = self.hist_len < self.HIST
         step_mean = np.where(short, 0.0, step_mean)
         turn_mean = np.where(self.hist_len < 2, 0.0, turn_mean)
-        # A fish seen a moment ago (history restarting after a merge) moves about one
-        # step; a lost fish may be anywhere near, the longer the farther.
-        broad = np.where(
-            self.coast_count > 0,
-            np.maximum(2.0 * p["sigma_v_px"], 0.5 * self.a) * (1.0 + self.coast_count),
-            2.0 * p["sigma_v_px"],
-        )
+        broad = np.maximum(2.0 * p["sigma_v_px"], 0.5 * self.a) * (1.0 + self.coast_count)
         self.pos, self.delta = predict(
             self.pos, self.delta, step_mean, turn_mean, p, rng, broad, short, BROAD_FRACTION
         )
