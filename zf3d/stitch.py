@@ -121,14 +121,14 @@ def _tracklet_table(df: pd.DataFrame, lab: np.ndarray) -> pd.DataFrame:
             "n": g.size(),
         }
     )
-    for name, part, sign in (("0", first, 1.0), ("1", last, 1.0)):
+    for name, part in (("0", first), ("1", last)):
         pg = part.groupby("seg")
         span = (pg["frame"].last() - pg["frame"].first()).to_numpy(float)
         dx = (pg["x"].last() - pg["x"].first()).to_numpy(float)
         dy = (pg["y"].last() - pg["y"].first()).to_numpy(float)
         with np.errstate(invalid="ignore", divide="ignore"):
-            tab["vx" + name] = np.where(span > 0, sign * dx / span, 0.0)
-            tab["vy" + name] = np.where(span > 0, sign * dy / span, 0.0)
+            tab["vx" + name] = np.where(span > 0, dx / span, 0.0)
+            tab["vy" + name] = np.where(span > 0, dy / span, 0.0)
     return tab
 
 
