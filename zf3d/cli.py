@@ -236,6 +236,47 @@ def cmd_track2d(a) -> None:
     )
 
 
+def cmd_overlay(a) -> None:
+    from zf3d import overlay
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import read_table
+    from zf3d.io.video import FrameSource
+
+    exp = load_experiment(a.experiment)
+    if a.view not in exp.views:
+        raise Zf3dError(f"{exp.root / 'experiment.yaml'}: no view {a.view!r} (views: {exp.views})")
+    path = exp.video(a.view)
+    if path is None:
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: view {a.view!r} has only detections "
+            f"({exp.detections(a.view)}), no video to draw on; add videos/{a.view}.mp4"
+        )
+    tracks = read_table(a.tracks2d, overlay.REQUIRED_COLUMNS)
+    src = FrameSource(path)
+    t0 = time.perf_counter()
+    res = overlay.write_overlay(
+        src,
+        tracks,
+        a.out,
+        trail=a.trail,
+        start=a.start,
+        frames=a.frames,
+        scale=a.scale,
+        fps=exp.fps,
+        name=str(a.tracks2d),
+    )
+    dt = time.perf_counter() - t0
+    log.info(
+        "%s: %d frames, %d ids, %.1f frames/s -> %s, %s",
+        a.view,
+        res["frames"],
+        res["ids"],
+        res["frames"] / dt,
+        res["video"],
+        res["still"],
+    )
+
+
 def cmd_fit_motion(a) -> None:
     from zf3d import motion
     from zf3d.io.tables import read_table
@@ -520,6 +561,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--view", required=True)
     p.add_argument("--params", help="the track2d config section, as JSON or a YAML file")
+
+    p = stage(
+        "overlay",
+        cmd_overlay,
+        "draw the 2D tracks on the view's video -> OUT.mp4 and a still OUT.png",
+        out=False,
+    )
+    p.add_argument("tracks2d", help="2D track table (OUT/tracks2d/VIEW.csv)")
+    p.add_argument("--view", required=True)
+    p.add_argument("--out", required=True, help="output video (.mp4); the still goes to OUT.png")
+    p.add_argument("--trail", type=int, default=30, help="trail length, frames (0: none)")
+    p.add_argument("--start", type=int, default=0, help="first frame drawn, 0-based")
+    p.add_argument("--frames", type=int, help="number of frames drawn (default: to the end)")
+    p.add_argument("--scale", type=float, default=1.0, help="output size / video size")
 
     p = stage(
         "fit-motion",
