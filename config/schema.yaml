@@ -59,7 +59,7 @@ properties:
         properties:
           enabled: {type: boolean, default: true}
           max_gap_frames: {type: integer, minimum: 1, default: 300, description: "Longest merge across which tracklets may be relinked, frames."}
-          pf_bonus: {type: number, minimum: 0, default: 3.0, description: "Cost reduction of the particle filter's own link, nats (its decision stands unless the motion disagrees by more)."}
+          pf_bonus: {type: number, minimum: 0, default: 1.0, description: "Cost reduction of the particle filter's own link, nats (its decision stands unless the motion disagrees by more)."}
   fuse3d:
     type: object
     default: {}

@@ -18,7 +18,7 @@ from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
-BLOB_COLUMNS = ["label", "x", "y", "area", "major", "minor", "angle"]
+BLOB_COLUMNS = ["label", "x", "y", "area", "major", "minor", "angle", "x0", "y0", "x1", "y1"]
 SPLIT_LEVELS = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0)  # threshold multipliers tried on a merged blob
 
 
@@ -74,7 +74,8 @@ def polarity(frames: np.ndarray, background: np.ndarray) -> str:
         raise Zf3dError(
             f"background shape {background.shape} differs from the frames' {frames.shape[1:]}"
         )
-    diff = frames.astype(np.float32) - background[None]
+    # every 4th pixel of every 4th row: the extremes of a million deviations are as clear
+    diff = frames[:, ::4, ::4].astype(np.float32) - background[None, ::4, ::4]
     bright = float(np.percentile(diff, 99.9))
     dark = float(np.percentile(-diff, 99.9))
     return "dark" if dark >= bright else "bright"
@@ -129,21 +130,27 @@ def mask_from_contrast(diff: np.ndarray, threshold: float, open_size: int = 2) -
 
 
 def contrast(frame: np.ndarray, background: np.ndarray, polarity: str) -> np.ndarray:
-    """Grey-level difference to the background, positive on the fish side.
+    """Grey-level difference to the background on the fish side, clipped at 0.
 
     Parameters
     ----------
     frame : ndarray, shape (h, w), uint8
-    background : ndarray, shape (h, w), float
+    background : ndarray, shape (h, w), uint8 or float
+        A float background is rounded to grey levels (pass a uint8 one to save that work
+        on every frame).
     polarity : {"dark", "bright"}
 
     Returns
     -------
-    ndarray, shape (h, w), float32
-        ``background - frame`` for dark fish, ``frame - background`` for bright fish.
+    ndarray, shape (h, w), uint8
+        ``background - frame`` for dark fish, ``frame - background`` for bright fish,
+        saturated to 0..255 (only the fish side matters).
     """
-    diff = np.asarray(frame, dtype=np.float32) - np.asarray(background, dtype=np.float32)
-    return -diff if polarity == "dark" else diff
+    frame = np.asarray(frame, dtype=np.uint8)
+    bg = np.asarray(background)
+    if bg.dtype != np.uint8:
+        bg = np.clip(np.rint(bg), 0, 255).astype(np.uint8)
+    return cv2.subtract(bg, frame) if polarity == "dark" else cv2.subtract(frame, bg)
 
 
 def ellipse_from_moments(
@@ -238,21 +245,75 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise Zf3dError(f"mask: expected (height, width), got shape {mask.shape}")
-    n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(
-        mask.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S
-    )
-    area = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
+    mask8 = mask.astype(np.uint8, copy=False)
+    n_lab, lab = cv2.connectedComponents(mask8, connectivity=8, ltype=cv2.CV_32S)
+    # Everything below works on the foreground pixels only (a small share of the image):
+    # cv2.findNonZero lists them far faster than a full-image scan.
+    nz = cv2.findNonZero(mask8)
+    if nz is None:
+        return lab, _empty_blobs()
+    nz = nz.reshape(-1, 2)  # (N, 1, 2) or (N, 2) depending on the OpenCV version
+    xs, ys = nz[:, 0], nz[:, 1]
+    lv = lab[ys, xs]
+    area = np.bincount(lv, minlength=n_lab)
     keep = area >= max(int(min_area), 1)
     keep[0] = False
-    remap = np.zeros(n_lab, dtype=np.int32)
     k = int(keep.sum())
+    remap = np.zeros(n_lab, dtype=np.int32)
     remap[keep] = np.arange(1, k + 1, dtype=np.int32)
-    labels = remap[lab]
+    if k < n_lab - 1:  # drop the noise components, renumber the others 1..k
+        lv = remap[lv]
+        lab[ys, xs] = lv
     if k == 0:
-        return labels, pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
-            {"label": np.int32, "area": np.int64}
-        )
-    return labels, blob_table(labels, k)
+        return lab, _empty_blobs()
+    return lab, _blob_rows(xs, ys, lv, k)
+
+
+def _empty_blobs() -> pd.DataFrame:
+    return pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
+        {"label": np.int32, "area": np.int64}
+    )
+
+
+def _blob_rows(xs: np.ndarray, ys: np.ndarray, lv: np.ndarray, k: int) -> pd.DataFrame:
+    """Blob table from the foreground pixels ``(xs, ys)`` and their labels ``lv`` (0..k)."""
+    on = lv > 0
+    xs, ys, lv = xs[on].astype(np.int64), ys[on].astype(np.int64), lv[on]
+    m = k + 1
+    cnt = np.bincount(lv, minlength=m)[1:]
+    # moments about each blob's bounding-box corner, for numerical accuracy
+    lo_x = np.full(m, np.iinfo(np.int64).max)
+    lo_y = lo_x.copy()
+    hi_x = np.full(m, -1, dtype=np.int64)
+    hi_y = hi_x.copy()
+    np.minimum.at(lo_x, lv, xs)
+    np.minimum.at(lo_y, lv, ys)
+    np.maximum.at(hi_x, lv, xs)
+    np.maximum.at(hi_y, lv, ys)
+    dx = (xs - lo_x[lv]).astype(np.float64)
+    dy = (ys - lo_y[lv]).astype(np.float64)
+
+    def bc(w):
+        return np.bincount(lv, weights=w, minlength=m)[1:]
+
+    cx, cy, major, minor, angle = ellipse_from_moments(
+        cnt, bc(dx), bc(dy), bc(dx * dx), bc(dx * dy), bc(dy * dy)
+    )
+    return pd.DataFrame(
+        {
+            "label": np.arange(1, k + 1, dtype=np.int32),
+            "x": cx + lo_x[1:],
+            "y": cy + lo_y[1:],
+            "area": cnt.astype(np.int64),
+            "major": major,
+            "minor": minor,
+            "angle": angle,
+            "x0": lo_x[1:],
+            "y0": lo_y[1:],
+            "x1": hi_x[1:] + 1,
+            "y1": hi_y[1:] + 1,
+        }
+    )
 
 
 def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:
@@ -270,38 +331,11 @@ def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:
         As :func:`find_blobs`.
     """
     if k == 0:
-        return pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
-            {"label": np.int32, "area": np.int64}
-        )
-    ys, xs = np.nonzero(labels)
-    lv = labels[ys, xs]
-    m = k + 1
-    cnt = np.bincount(lv, minlength=m)[1:]
-    # moments about each blob's first pixel, for numerical accuracy
-    first = np.full(m, -1, dtype=np.int64)
-    first[lv[::-1]] = np.arange(lv.size)[::-1]
-    x0 = xs[first[1:]].astype(np.float64)
-    y0 = ys[first[1:]].astype(np.float64)
-    dx = xs - x0[lv - 1]
-    dy = ys - y0[lv - 1]
-
-    def bc(w):
-        return np.bincount(lv, weights=w, minlength=m)[1:]
-
-    cx, cy, major, minor, angle = ellipse_from_moments(
-        cnt, bc(dx), bc(dy), bc(dx * dx), bc(dx * dy), bc(dy * dy)
-    )
-    return pd.DataFrame(
-        {
-            "label": np.arange(1, k + 1, dtype=np.int32),
-            "x": cx + x0,
-            "y": cy + y0,
-            "area": cnt.astype(np.int64),
-            "major": major,
-            "minor": minor,
-            "angle": angle,
-        }
-    )
+        return _empty_blobs()
+    nz = cv2.findNonZero((labels > 0).view(np.uint8))
+    nz = nz.reshape(-1, 2)  # (N, 1, 2) or (N, 2) depending on the OpenCV version
+    xs, ys = nz[:, 0], nz[:, 1]
+    return _blob_rows(xs, ys, labels[ys, xs], k)
 
 
 def split_blobs(

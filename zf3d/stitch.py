@@ -42,7 +42,7 @@ from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
-DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 3.0}
+DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 1.0}
 
 VELOCITY_FRAMES = 4  # frames at a tracklet end used for its velocity
 SIGMA_P_PX = 1.0  # position noise of an isolated fish, px

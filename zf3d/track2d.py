@@ -827,9 +827,6 @@ class ParticleTracker:
         axis = self.delta[np.arange(n), best]
         if merged_blobs.size:
             split_c = np.full((n, 2), np.nan)
-            if SPLIT_BLEND > 0:
-                ys, xs = np.nonzero(labels)
-                lv = labels[ys, xs]
             for k in merged_blobs:
                 fish = np.flatnonzero((assigned == k) & ~coasting)
                 if fish.size < 2:
@@ -869,8 +866,9 @@ class ParticleTracker:
                 wt = wj**JOINT_RESAMPLE_POWER + 1e-300
                 w[fish] = wt / wt.sum(axis=1, keepdims=True)
                 if SPLIT_BLEND > 0:
-                    sel = lv == k + 1
-                    fx, fy = xs[sel].astype(float), ys[sel].astype(float)
+                    bx0, by0, bx1, by1 = (int(blobs[c].iat[k]) for c in ("x0", "y0", "x1", "y1"))
+                    ys, xs = np.nonzero(labels[by0:by1, bx0:bx1] == k + 1)
+                    fx, fy = (xs + bx0).astype(float), (ys + by0).astype(float)
                     owner = split_blob(fx, fy, cj, self.a[fish], self.b[fish], aj, n_iter=1)
                     cnt = np.bincount(owner, minlength=fish.size)
                     have = cnt > 0
@@ -990,7 +988,8 @@ def track(
         background = estimate_background(sample)
         if pol == "auto":
             pol = polarity(sample, background)
-    background = np.asarray(background, dtype=np.float32)
+    # grey levels: the frame-by-frame contrast is then one saturating uint8 subtraction
+    background = np.clip(np.rint(np.asarray(background, dtype=np.float32)), 0, 255).astype(np.uint8)
 
     def detect(t: int, frame: np.ndarray) -> tuple[np.ndarray, pd.DataFrame]:
         nonlocal pol
