@@ -46,17 +46,17 @@ def _runs(src_path: Path, n: int, nn_gate: float):
     from zf3d.track2d import track_source
 
     def pf(**params):
-        return lambda: track_source(FrameSource(src_path), n, params)
+        return lambda seed: track_source(FrameSource(src_path), n, {**params, "seed": seed})
 
-    def nn():
+    def nn(seed):
         return hungarian_nn(detect_source(FrameSource(src_path), {}), n, nn_gate)
 
     return [
-        ("zf3d (hybrid)", pf()),
-        ("zf3d, online only (no stitching)", pf(stitch={"enabled": False})),
-        ("zf3d + split_blobs", pf(split_blobs=True)),
-        ("uniform motion", pf(motion_model="uniform")),
-        ("Hungarian NN", nn),
+        ("zf3d (hybrid)", pf(), True),
+        ("zf3d, online only (no stitching)", pf(stitch={"enabled": False}), True),
+        ("zf3d + split_blobs", pf(split_blobs=True), True),
+        ("uniform motion", pf(motion_model="uniform"), True),
+        ("Hungarian NN", nn, False),
     ]
 
 
@@ -76,23 +76,40 @@ def _detection_runs(gt: pd.DataFrame, n: int, nn_gate: float, seed: int):
         for _, g in det.groupby("frame")
     ]
     return [
-        ("zf3d on points (detection_size_px 12)", lambda: track_detections(det, n, {})),
-        ("Hungarian NN on points", lambda: hungarian_nn(blobs, n, nn_gate)),
+        (
+            "zf3d on points (detection_size_px 12)",
+            lambda s: track_detections(det, n, {"seed": s}),
+            True,
+        ),
+        ("Hungarian NN on points", lambda s: hungarian_nn(blobs, n, nn_gate), False),
     ]
 
 
-def _score(name, runs, gt, threshold, frames, n_frames):
+def _score(name, runs, gt, threshold, frames, n_frames, seeds):
+    """Score every tracker; the random ones once per tracker seed 0..seeds-1."""
     from zf3d.evaluate import evaluate
 
     rows = []
-    for tracker, fn in runs:
-        t0 = time.perf_counter()
-        df = fn()
-        dt = time.perf_counter() - t0
-        m = evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames=frames)
-        rows.append((name, tracker, m, n_frames / dt, int(df["id"].nunique())))
-        print(f"  {name} / {tracker}: done in {dt:.1f} s", file=sys.stderr)
+    for tracker, fn, random in runs:
+        ms, fps, ids = [], [], []
+        for seed in range(seeds if random else 1):
+            t0 = time.perf_counter()
+            df = fn(seed)
+            dt = time.perf_counter() - t0
+            ms.append(evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames=frames))
+            fps.append(n_frames / dt)
+            ids.append(int(df["id"].nunique()))
+            print(f"  {name} / {tracker} / seed {seed}: done in {dt:.1f} s", file=sys.stderr)
+        rows.append((name, tracker, ms, sum(fps) / len(fps), max(ids)))
     return rows
+
+
+def _cell(ms, key, fmt):
+    v = [m[key] for m in ms]
+    mean = sum(v) / len(v)
+    if len(v) == 1:
+        return format(mean, fmt)
+    return f"{format(mean, fmt)} ({format(min(v), fmt)}-{format(max(v), fmt)})"
 
 
 def main() -> None:
@@ -101,6 +118,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic videos")
     ap.add_argument(
         "--nn-gate", type=float, default=30.0, help="Hungarian NN linking gate, px (default 30)"
+    )
+    ap.add_argument(
+        "--tracker-seeds",
+        type=int,
+        default=3,
+        help="runs of each random tracker, seeds 0..N-1 (identities vary with the seed)",
     )
     ap.add_argument("--skip-synth", action="store_true")
     ap.add_argument("--out", help="also write the table (Markdown) to this file")
@@ -126,7 +149,13 @@ def main() -> None:
                 gt = pd.read_csv(exp / "gt" / "tracks2d" / "top.csv")
                 name = f"synthetic {n} fish, {a.frames} frames"
                 rows += _score(
-                    name, _runs(exp / "videos" / "top.mp4", n, a.nn_gate), gt, 8.0, "all", a.frames
+                    name,
+                    _runs(exp / "videos" / "top.mp4", n, a.nn_gate),
+                    gt,
+                    8.0,
+                    "all",
+                    a.frames,
+                    a.tracker_seeds,
                 )
                 rows += _score(
                     f"synthetic {n} fish, point detections",
@@ -135,6 +164,7 @@ def main() -> None:
                     8.0,
                     "all",
                     a.frames,
+                    a.tracker_seeds,
                 )
     ft = DATA / "fasttrack"
     if (ft / "tracking.txt").is_file():
@@ -159,18 +189,23 @@ def main() -> None:
             5.0,
             "gt",
             n_img,
+            a.tracker_seeds,
         )
     lines = [
         f"zf3d 2D trackers vs baselines, {time.strftime('%Y-%m-%d')}, "
-        f"`python benchmarks/trackers.py --frames {a.frames} --seed {a.seed} --nn-gate {a.nn_gate:g}`",
+        f"`python benchmarks/trackers.py --frames {a.frames} --seed {a.seed} "
+        f"--nn-gate {a.nn_gate:g} --tracker-seeds {a.tracker_seeds}`",
+        "",
+        f"Random trackers: mean (min-max) over tracker seeds 0..{a.tracker_seeds - 1}.",
         "",
         "| set | tracker | MOTA | IDF1 | ID switches | FP | FN | ids | frames/s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, tracker, m, fps, ids in rows:
+    for name, tracker, ms, fps, ids in rows:
         lines.append(
-            f"| {name} | {tracker} | {m['mota']:.3f} | {m['idf1']:.3f} | {m['num_switches']} | "
-            f"{m['num_false_positives']} | {m['num_misses']} | {ids} | {fps:.1f} |"
+            f"| {name} | {tracker} | {_cell(ms, 'mota', '.3f')} | {_cell(ms, 'idf1', '.3f')} | "
+            f"{_cell(ms, 'num_switches', '.1f')} | {_cell(ms, 'num_false_positives', '.0f')} | "
+            f"{_cell(ms, 'num_misses', '.0f')} | {ids} | {fps:.1f} |"
         )
     lines += ["", *notes]
     text = "\n".join(lines)

@@ -7,7 +7,7 @@ calibrate:
   max_image_rms_px: 1.0
 
 track2d:
-  particles: 200
+  particles: 500
   seed: 0
 
 fuse3d:

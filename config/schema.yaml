@@ -37,7 +37,7 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      particles: {type: integer, minimum: 10, default: 200, description: Particles per fish.}
+      particles: {type: integer, minimum: 10, default: 500, description: "Particles per fish (500: identities are much less sensitive to the seed than with 200; see docs/benchmarks.md)."}
       seed: {type: integer, default: 0, description: Seed of the tracker's numpy Generator.}
       threshold: {type: number, exclusiveMinimum: 0, default: 25, description: "Foreground threshold, grey levels above or below the background."}
       polarity: {enum: [dark, bright, auto], default: auto, description: "Fish darker or brighter than the background."}

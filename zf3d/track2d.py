@@ -54,7 +54,7 @@ from zf3d.errors import Zf3dError
 log = logging.getLogger(__name__)
 
 DEFAULTS: dict = {
-    "particles": 200,
+    "particles": 500,
     "seed": 0,
     "threshold": 25.0,
     "polarity": "auto",
