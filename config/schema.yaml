@@ -50,6 +50,8 @@ properties:
       turn_decay: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "Attenuation constant d of eq. (6)."}
       motion_model: {enum: [hybrid, uniform], default: hybrid, description: "Particle motion model: hybrid = third-order step model and attenuated turning (paper eq. 3-7); uniform = constant velocity, the last step along the last head direction (the paper's Fig. 5 comparison)."}
       detection_size_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "External detections (detections/<view>.csv, one view): diameter of the disc that stands for a point without major/minor/angle, px."}
+      chunk_frames: {type: integer, minimum: 0, default: 0, description: "Track videos longer than this in overlapping chunks (memory bounded by the chunk; chunks run in parallel with workers > 1); 0 = one pass."}
+      workers: {type: integer, minimum: 1, default: 1, description: "Processes for chunked tracking; also the rule's threads."}
       split_blobs: {type: boolean, default: false, description: "Split a blob of touching fish at higher contrast thresholds into one piece per dark body core (helps top views of fish that touch by their fins, e.g. FastTrack; hurts side views where fish lie across each other: see docs/benchmarks.md)."}
       stitch:
         type: object

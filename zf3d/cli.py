@@ -223,7 +223,10 @@ def cmd_track2d(a) -> None:
     _check_frame_counts(exp)
     src = FrameSource(path)
     t0 = time.perf_counter()
-    tracks = track2d.track_source(src, exp.fish, _params(a.params))
+    params = _params(a.params)
+    if a.workers is not None:
+        params["workers"] = a.workers
+    tracks = track2d.track_source(src, exp.fish, params)
     dt = time.perf_counter() - t0
     write_table(tracks, out)
     log.info(
@@ -561,6 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--view", required=True)
     p.add_argument("--params", help="the track2d config section, as JSON or a YAML file")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="processes for chunked tracking (overrides track2d.workers; needs chunk_frames)",
+    )
 
     p = stage(
         "overlay",

@@ -390,3 +390,68 @@ def _fill_gaps(
             new_id[left[b]] = interp[a]
             prev_row_id[interp[a]] = int(pf_id[left[b]])
     return new_id
+
+
+def join_chunks(chunks: list[pd.DataFrame]) -> pd.DataFrame:
+    """Join the tracks of overlapping chunks of one video into one table.
+
+    Consecutive chunks must share some frames. In each overlap the next chunk's ids are
+    matched to the previous chunk's by a Hungarian assignment on their mean distance over
+    the shared frames; the cut is the shared frame where most fish are alone in their blob
+    in both chunks (nearest the middle of the overlap on a tie), so it rarely falls inside a
+    merge. The first chunk's ids are kept.
+
+    Parameters
+    ----------
+    chunks : list of DataFrame
+        Tables as from :func:`zf3d.track2d.track`, in video order, with global frame numbers
+        and the same ids (0..n-1) in each.
+
+    Returns
+    -------
+    DataFrame
+        One table, sorted by frame, id.
+
+    Raises
+    ------
+    Zf3dError
+        Two consecutive chunks share no frame.
+    """
+    if not chunks:
+        raise Zf3dError("join_chunks: no chunks")
+    out = []
+    prev = chunks[0]
+    for k, nxt in enumerate(chunks[1:], start=1):
+        n_ids = prev["id"].nunique()
+        full_a = prev.groupby("frame").size()
+        full_b = nxt.groupby("frame").size()
+        shared = np.intersect1d(
+            full_a.index[full_a == n_ids], full_b.index[full_b == nxt["id"].nunique()]
+        )
+        if shared.size == 0:
+            raise Zf3dError(f"join_chunks: chunks {k - 1} and {k} share no frame")
+        a = prev[prev["frame"].isin(shared)].sort_values(["frame", "id"])
+        b = nxt[nxt["frame"].isin(shared)].sort_values(["frame", "id"])
+        ids_a, ids_b = np.unique(a["id"]), np.unique(b["id"])
+        pa = a[["x", "y"]].to_numpy(float).reshape(shared.size, ids_a.size, 2)
+        pb = b[["x", "y"]].to_numpy(float).reshape(shared.size, ids_b.size, 2)
+        cost = np.linalg.norm(pa[:, :, None] - pb[:, None, :], axis=-1).mean(axis=0)
+        ra, cb = linear_sum_assignment(cost)
+        mapping = dict(zip(ids_b[cb].tolist(), ids_a[ra].tolist(), strict=True))
+        conf = confident(a).reshape(shared.size, -1).sum(1) + confident(b).reshape(
+            shared.size, -1
+        ).sum(1)
+        best = np.flatnonzero(conf == conf.max())
+        cut = int(shared[best[np.argmin(np.abs(best - shared.size // 2))]])
+        log.info(
+            "join_chunks: chunk %d joined at frame %d (mean id distance %.2f px)",
+            k,
+            cut,
+            float(cost[ra, cb].mean()),
+        )
+        out.append(prev[prev["frame"] < cut])
+        prev = nxt.assign(id=nxt["id"].map(mapping).to_numpy())
+        prev = prev[prev["frame"] >= cut]
+    out.append(prev)
+    df = pd.concat(out, ignore_index=True)
+    return df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)

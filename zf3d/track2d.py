@@ -33,6 +33,7 @@ import copy
 import itertools
 import logging
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pandas as pd
@@ -68,6 +69,8 @@ DEFAULTS: dict = {
     "motion_model": "hybrid",
     "split_blobs": False,
     "detection_size_px": 12.0,
+    "chunk_frames": 0,
+    "workers": 1,
     "stitch": dict(stitching.DEFAULTS),
 }
 
@@ -94,6 +97,7 @@ JOINT_RESAMPLE_POWER = 0.3  # merged fish resample on weight**power (keeps the c
 JOINT_STAGES = 2  # annealing stages: redraw particles around the fit and score again
 ANNEAL_PX = 1.5  # position jitter of a redrawn particle, px
 ANNEAL_DEG = 6.0  # orientation jitter of a redrawn particle, deg
+CHUNK_OVERLAP = 60  # frames shared by consecutive chunks, where their ids are matched
 SPLIT_AREA_RATIO = 1.5  # blobs this many single-fish areas large are tried for a split
 
 
@@ -130,6 +134,8 @@ def params_with_defaults(params: dict | None) -> dict:
         ("motion_model", p["motion_model"] in MOTION_MODELS, "hybrid or uniform"),
         ("split_blobs", isinstance(p["split_blobs"], bool), "true or false"),
         ("detection_size_px", float(p["detection_size_px"]) > 0, "> 0"),
+        ("chunk_frames", int(p["chunk_frames"]) >= 0, "an integer >= 0 (0: no chunks)"),
+        ("workers", int(p["workers"]) >= 1, "an integer >= 1"),
         ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
     ]
     for key, ok, want in checks:
@@ -1224,6 +1230,12 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     The background is the median of ``source.sample(background_frames)``, the polarity (if
     "auto") is decided on the same sample, and ``rng = default_rng(params["seed"])``.
 
+    With ``chunk_frames > 0`` a video longer than that is tracked in chunks of
+    ``chunk_frames`` (overlapping by :data:`CHUNK_OVERLAP` frames), ``workers`` at a time in
+    separate processes (chunk ``k`` uses seed ``seed + k``); the chunks are joined in their
+    overlaps (:func:`zf3d.stitch.join_chunks`) and stitched once over the whole video. Memory
+    then grows with the chunk, not with the video, and the wall time divides by the workers.
+
     Returns
     -------
     DataFrame
@@ -1235,5 +1247,51 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     if p["polarity"] == "auto":
         p["polarity"] = polarity(sample, background)
         log.info("%s: fish polarity %s", source.path, p["polarity"])
+    n = len(source)
+    size = int(p["chunk_frames"])
+    if size <= 0 or n <= size + CHUNK_OVERLAP:
+        rng = np.random.default_rng(int(p["seed"]))
+        return track(iter(source), n_fish, p, rng, background=background, n_frames=n)
+    starts = list(range(0, n, size))
+    if n - starts[-1] < size // 2:  # no short tail chunk: the previous one runs to the end
+        starts.pop()
+    spans = [
+        (s, n if k == len(starts) - 1 else min(s + size + CHUNK_OVERLAP, n))
+        for k, s in enumerate(starts)
+    ]
+    chunk_p = {**p, "stitch": {**p["stitch"], "enabled": False}}
+    jobs = [
+        (str(source.path), s, e, n_fish, {**chunk_p, "seed": int(p["seed"]) + k}, background)
+        for k, (s, e) in enumerate(spans)
+    ]
+    log.info(
+        "%s: %d frames in %d chunks of about %d frames, %d worker(s)",
+        source.path,
+        n,
+        len(jobs),
+        size,
+        int(p["workers"]),
+    )
+    if int(p["workers"]) > 1:
+        with ProcessPoolExecutor(max_workers=int(p["workers"])) as pool:
+            tables = list(pool.map(_track_chunk, jobs))
+    else:
+        tables = [_track_chunk(j) for j in jobs]
+    df = stitching.join_chunks(tables)
+    if p["stitch"]["enabled"]:
+        df = stitching.stitch(df, p["stitch"])
+    return df
+
+
+def _track_chunk(job: tuple) -> pd.DataFrame:
+    """Track frames ``start .. stop - 1`` of a video (one chunk; runs in a worker process)."""
+    from zf3d.io.video import FrameSource
+
+    path, start, stop, n_fish, p, background = job
+    src = FrameSource(path)
     rng = np.random.default_rng(int(p["seed"]))
-    return track(iter(source), n_fish, p, rng, background=background, n_frames=len(source))
+    df = track(
+        src.frames(start, stop), n_fish, p, rng, background=background, n_frames=stop - start
+    )
+    log.info("%s: chunk of frames %d-%d tracked", path, start, stop - 1)
+    return df.assign(frame=df["frame"] + start)

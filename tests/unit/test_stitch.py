@@ -73,3 +73,17 @@ def test_stitch_params():
         params_with_defaults({"max_gap_frames": 0})
     with pytest.raises(Zf3dError, match="unknown"):
         params_with_defaults({"gap": 3})
+
+
+def test_join_chunks_matches_ids_in_the_overlap():
+    from zf3d.stitch import join_chunks
+
+    df, truth = _crossing(swap=False)
+    a = df[df.frame <= 22]
+    b = df[df.frame >= 20].assign(id=lambda d: 1 - d["id"])  # the next chunk's own ids
+    out = join_chunks([a, b])
+    assert len(out) == len(df) and out["frame"].nunique() == df["frame"].nunique()
+    for i in range(2):
+        assert _id_at(out, 5, truth[5, i]) == _id_at(out, 28, truth[28, i])
+    with pytest.raises(Zf3dError, match="share no frame"):
+        join_chunks([df[df.frame < 10], df[df.frame > 20]])

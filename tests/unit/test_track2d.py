@@ -383,3 +383,28 @@ def test_track_detections_keeps_identities_through_a_crossing():
     assert np.median(err) < 1.0 and np.percentile(err, 95) < 4.0  # no swap at the crossing
     with pytest.raises(Zf3dError, match="empty"):
         track_detections(det.iloc[:0], 3, {})
+
+
+def test_chunked_tracking_keeps_ids_across_chunks(tmp_path):
+    from zf3d.io.video import FrameSource
+
+    n = 200
+    t = np.arange(n)[:, None] / 15.0 + 2 * np.pi * np.arange(3)[None] / 3
+    gt = np.stack([160 + 90 * np.cos(t), 110 + 70 * np.sin(t)], axis=-1)  # (n, 3, 2)
+    rng = np.random.default_rng(0)
+    for f in range(n):
+        img = np.full((220, 320), 200, np.uint8)
+        for i in range(3):
+            heading = np.degrees(t[f, i]) + 90.0
+            cv2.ellipse(img, (tuple(gt[f, i]), (26.0, 7.0), heading), 60, -1, cv2.LINE_AA)
+        img = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(tmp_path / f"f{f:04d}.png"), img)
+    src = FrameSource(tmp_path)
+    first = next(src.frames(70, 71))
+    assert np.array_equal(first, cv2.imread(str(tmp_path / "f0070.png"), cv2.IMREAD_GRAYSCALE))
+    df = track_source(src, 3, {"particles": 100, "chunk_frames": 60, "workers": 2})
+    assert len(df) == 3 * n and (df.groupby("frame").size() == 3).all()
+    pos = df.sort_values(["frame", "id"])[["x", "y"]].to_numpy().reshape(n, 3, 2)
+    _, ids = linear_sum_assignment(np.linalg.norm(pos[0][:, None] - gt[0][None], axis=-1).T)
+    err = np.linalg.norm(pos[:, ids] - gt, axis=-1)
+    assert np.percentile(err, 99) < 2.0  # the same fish keeps its id through every chunk

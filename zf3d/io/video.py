@@ -56,7 +56,10 @@ class FrameSource:
             cap.release()
             self.size = (frame.shape[1], frame.shape[0])
             # Container frame counts can be wrong; count by decoding when they look bad.
-            self.n_frames = n if n > 0 else sum(1 for _ in self)
+            if n <= 0:
+                self.n_frames = np.iinfo(np.int64).max  # read to the end to count
+                n = sum(1 for _ in self)
+            self.n_frames = n
         else:
             raise Zf3dError(f"{self.path}: video not found")
 
@@ -71,8 +74,18 @@ class FrameSource:
 
     def __iter__(self) -> Iterator[np.ndarray]:
         """Yield frames in order as (height, width) uint8 arrays."""
+        return self.frames()
+
+    def frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Yield frames ``start .. stop - 1`` in order as (height, width) uint8 arrays.
+
+        Videos are decoded from the first frame (frames before ``start`` are grabbed, not
+        converted): exact frame numbers whatever the codec's keyframes, at the price of
+        decoding, which is far faster than tracking.
+        """
+        stop = self.n_frames if stop is None else min(stop, self.n_frames)
         if self._files is not None:
-            for f in self._files:
+            for f in self._files[start:stop]:
                 img = self._read_image(f)
                 if (img.shape[1], img.shape[0]) != self.size:
                     raise Zf3dError(
@@ -83,7 +96,10 @@ class FrameSource:
             return
         cap = cv2.VideoCapture(str(self.path))
         try:
-            while True:
+            for _ in range(start):
+                if not cap.grab():
+                    return
+            for _ in range(start, stop):
                 ok, frame = cap.read()
                 if not ok:
                     break
