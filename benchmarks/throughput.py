@@ -1,7 +1,8 @@
 """Throughput of zf3d's 2D tracker against the decoding floor, on the same videos, in one run.
 
 Prints a table: decode-only frames/s (OpenCV, to grey), track2d frames/s (background
-sampling included), their ratio, and the peak resident memory of each measurement (each
+sampling included), their ratio, the ratio with two chunks tracked in two processes
+(``chunk_frames`` = half the video, ``workers: 2``), and the peak resident memory of each measurement (each
 runs in its own process so the peaks do not mix). Also the GTSAM smoothing time per 1000
 frames per fish.
 
@@ -43,10 +44,11 @@ from zf3d.io.video import FrameSource
 from zf3d.track2d import track_source
 logging.disable(logging.INFO)
 src = FrameSource(sys.argv[1]); t0 = time.perf_counter()
-df = track_source(src, int(sys.argv[2]), {})
+df = track_source(src, int(sys.argv[2]), json.loads(sys.argv[3]))
 dt = time.perf_counter() - t0
+peak = max(resource.getrusage(w).ru_maxrss for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
 print(json.dumps({"fps": src.n_frames / dt, "frames": src.n_frames, "ids": int(df["id"].nunique()),
-                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "peak_mb": peak / 1024}))
 """
 
 SMOOTH = """
@@ -102,7 +104,10 @@ def main() -> None:
         rows = []
         for name, path, n in videos:
             dec = _run(DECODE, path)
-            trk = _run(TRACK, path, n)
+            trk = _run(TRACK, path, n, "{}")
+            # two chunks in two processes (each chunk also decodes the frames before it)
+            half = -(-dec["frames"] // 2)
+            par = _run(TRACK, path, n, json.dumps({"chunk_frames": half, "workers": 2}))
             rows.append(
                 (
                     name,
@@ -110,6 +115,7 @@ def main() -> None:
                     dec["fps"],
                     trk["fps"],
                     trk["fps"] / dec["fps"],
+                    par["fps"] / dec["fps"],
                     dec["peak_mb"],
                     trk["peak_mb"],
                     trk["ids"],
@@ -120,12 +126,14 @@ def main() -> None:
     lines = [
         f"zf3d throughput, {time.strftime('%Y-%m-%d')}, {sys.platform}, python {sys.version.split()[0]}",
         "",
-        "| video | frames | decode fps | track2d fps | ratio | decode peak MB | track2d peak MB | ids / fish |",
-        "|---|---|---|---|---|---|---|---|",
+        "| video | frames | decode fps | track2d fps | ratio | ratio, 2 workers | decode peak MB "
+        "| track2d peak MB | ids / fish |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]:.1f} | {r[4]:.2f} | {r[5]:.0f} | {r[6]:.0f} | {r[7]} / {r[8]} |"
+            f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]:.1f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.0f} "
+            f"| {r[7]:.0f} | {r[8]} / {r[9]} |"
         )
     lines += [
         "",

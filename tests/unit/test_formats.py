@@ -132,3 +132,18 @@ def test_zef_missing_files(tmp_path):
 def test_group_pinhole_drops_interfaces():
     cam = Camera("a", np.eye(3), interface={"point": [0, 0, 5], "normal": [0, 0, 1]})
     assert cam.interface is not None and CameraGroup([cam]).pinhole()[0].interface is None
+
+
+def test_atomic_writes_get_the_usual_file_permissions(tmp_path):
+    import os
+
+    import pandas as pd
+
+    from zf3d.io.tables import write_table
+
+    umask = os.umask(0o022)
+    try:
+        write_table(pd.DataFrame({"a": [1]}), tmp_path / "t.csv")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "t.csv").stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600
