@@ -69,7 +69,7 @@ properties:
     properties:
       gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "Largest ray-to-ray distance of a cross-view pair (3D hypotheses and new tracks), mm."}
       link_gate_px: {type: number, exclusiveMinimum: 0, default: 30.0, description: "Largest distance between a track's projected prediction and a candidate, px."}
-      continuity_bonus_px: {type: number, minimum: 0, default: 3.0, description: "Cost reduction for the candidate that continues a track's 2D identity, px."}
+      continuity_bonus_px: {type: number, minimum: 0, default: 0.0, description: "Cost reduction for the candidate that continues a track's 2D identity, px (0: measured better on the demo over three tracker seeds, README)."}
       reproj_gate_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "Largest reprojection error of a pairing that starts a track, px."}
       innovation_gate: {type: number, exclusiveMinimum: 0, default: 25.0, description: Largest squared Mahalanobis distance between a measurement and the track's prediction.}
       single_view: {type: boolean, default: false, description: "Let one view alone update a track when the views disagree (ray measurement)."}

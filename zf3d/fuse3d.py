@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 DEFAULTS = {
     "gate_mm": 5.0,
     "link_gate_px": 30.0,
-    "continuity_bonus_px": 3.0,
+    "continuity_bonus_px": 0.0,
     "reproj_gate_px": 12.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
