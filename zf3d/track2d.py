@@ -326,16 +326,20 @@ def ellipse_points(
 
     Returns
     -------
-    ndarray, shape (..., m, 2)
-        Points, px.
+    ndarray, shape (..., m, 2), float32
+        Points, px (single precision: ample for pixel lookups, half the memory traffic).
     """
-    th = np.radians(angle_deg)[..., None]
+    f4 = np.float32
+    th = np.radians(np.asarray(angle_deg, dtype=f4))[..., None]
     c, s = np.cos(th), np.sin(th)
-    u = unit[:, 0] * (0.5 * np.asarray(major))[..., None]
-    v = unit[:, 1] * (0.5 * np.asarray(minor))[..., None]
-    x = pos[..., 0, None] + c * u - s * v
-    y = pos[..., 1, None] + s * u + c * v
-    return np.stack([x, y], axis=-1)
+    unit = np.asarray(unit, dtype=f4)
+    u = unit[:, 0] * (f4(0.5) * np.asarray(major, dtype=f4))[..., None]
+    v = unit[:, 1] * (f4(0.5) * np.asarray(minor, dtype=f4))[..., None]
+    pos = np.asarray(pos, dtype=f4)
+    out = np.empty((*np.broadcast_shapes(th.shape[:-1], pos.shape[:-1]), unit.shape[0], 2), f4)
+    out[..., 0] = pos[..., 0, None] + c * u - s * v
+    out[..., 1] = pos[..., 1, None] + s * u + c * v
+    return out
 
 
 def lookup_labels(labels: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -352,11 +356,14 @@ def lookup_labels(labels: np.ndarray, pts: np.ndarray) -> np.ndarray:
     ndarray, shape ``pts.shape[:-1]``, int32
     """
     h, w = labels.shape
-    xi = np.rint(pts[..., 0]).astype(np.intp)
-    yi = np.rint(pts[..., 1]).astype(np.intp)
-    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    out = labels[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
-    return np.where(inside, out, 0).astype(np.int32)
+    # Read a copy of the image with a one-pixel border of background: a point clipped to
+    # [-1, w] x [-1, h] then lands on the border when it is outside, so no mask is needed.
+    padded = np.zeros((h + 2, w + 2), dtype=np.int32)
+    padded[1:-1, 1:-1] = labels
+    # + 1.5 then truncation = rounding to the nearest pixel, shifted by the border
+    xi = (np.clip(pts[..., 0], -1.0, w) + 1.5).astype(np.int32)
+    yi = (np.clip(pts[..., 1], -1.0, h) + 1.5).astype(np.int32)
+    return padded.ravel().take(yi * (w + 2) + xi)
 
 
 def weigh(point_labels: np.ndarray, blob_label: np.ndarray) -> np.ndarray:
