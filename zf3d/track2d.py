@@ -71,6 +71,7 @@ DEFAULTS: dict = {
     "detection_size_px": 12.0,
     "chunk_frames": 0,
     "workers": 1,
+    "fit_motion": False,
     "stitch": dict(stitching.DEFAULTS),
 }
 
@@ -136,6 +137,7 @@ def params_with_defaults(params: dict | None) -> dict:
         ("detection_size_px", float(p["detection_size_px"]) > 0, "> 0"),
         ("chunk_frames", int(p["chunk_frames"]) >= 0, "an integer >= 0 (0: no chunks)"),
         ("workers", int(p["workers"]) >= 1, "an integer >= 1"),
+        ("fit_motion", isinstance(p["fit_motion"], bool), "true or false"),
         ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
     ]
     for key, ok, want in checks:
@@ -1237,6 +1239,10 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     The background is the median of ``source.sample(background_frames)``, the polarity (if
     "auto") is decided on the same sample, and ``rng = default_rng(params["seed"])``.
 
+    With ``fit_motion`` the video is tracked twice: the motion parameters (sigma_v, the
+    turning sigmas and d) are fitted to the first pass's confident segments and used for
+    the second (:func:`_track_fitted`).
+
     With ``chunk_frames > 0`` a video longer than that is tracked in chunks of
     ``chunk_frames`` (overlapping by :data:`CHUNK_OVERLAP` frames), ``workers`` at a time in
     separate processes (chunk ``k`` uses seed ``seed + k``); the chunks are joined in their
@@ -1249,6 +1255,8 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
         As :func:`track`.
     """
     p = params_with_defaults(params)
+    if p["fit_motion"]:
+        return _track_fitted(source, n_fish, p)
     sample = source.sample(int(p["background_frames"]))
     background = estimate_background(sample)
     if p["polarity"] == "auto":
@@ -1288,6 +1296,22 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     if p["stitch"]["enabled"]:
         df = stitching.stitch(df, p["stitch"])
     return df
+
+
+def _track_fitted(source, n_fish: int, p: dict) -> pd.DataFrame:
+    """Two passes: track with the given motion parameters, fit them to the confident
+    segments of that result (:func:`zf3d.motion.fit_motion`, section 4.1), track again."""
+    from zf3d import motion  # motion imports this module
+
+    first = track_source(source, n_fish, {**p, "fit_motion": False})
+    try:
+        fit = motion.fit_motion(first)
+    except Zf3dError as err:
+        log.warning("%s: motion fit failed (%s); keeping the first pass", source.path, err)
+        return first
+    fitted = motion.motion_params(fit)
+    log.info("%s: motion parameters fitted on the first pass: %s", source.path, fitted)
+    return track_source(source, n_fish, {**p, **fitted, "fit_motion": False})
 
 
 def _track_chunk(job: tuple) -> pd.DataFrame:

@@ -385,12 +385,10 @@ def test_track_detections_keeps_identities_through_a_crossing():
         track_detections(det.iloc[:0], 3, {})
 
 
-def test_chunked_tracking_keeps_ids_across_chunks(tmp_path):
-    from zf3d.io.video import FrameSource
-
-    n = 200
+def _circling_video(folder, n=200):
+    """Three fish on one circle (never merging), written as PNGs; truth (n, 3, 2), px."""
     t = np.arange(n)[:, None] / 15.0 + 2 * np.pi * np.arange(3)[None] / 3
-    gt = np.stack([160 + 90 * np.cos(t), 110 + 70 * np.sin(t)], axis=-1)  # (n, 3, 2)
+    gt = np.stack([160 + 90 * np.cos(t), 110 + 70 * np.sin(t)], axis=-1)
     rng = np.random.default_rng(0)
     for f in range(n):
         img = np.full((220, 320), 200, np.uint8)
@@ -398,7 +396,15 @@ def test_chunked_tracking_keeps_ids_across_chunks(tmp_path):
             heading = np.degrees(t[f, i]) + 90.0
             cv2.ellipse(img, (tuple(gt[f, i]), (26.0, 7.0), heading), 60, -1, cv2.LINE_AA)
         img = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
-        cv2.imwrite(str(tmp_path / f"f{f:04d}.png"), img)
+        cv2.imwrite(str(folder / f"f{f:04d}.png"), img)
+    return gt
+
+
+def test_chunked_tracking_keeps_ids_across_chunks(tmp_path):
+    from zf3d.io.video import FrameSource
+
+    n = 200
+    gt = _circling_video(tmp_path, n)
     src = FrameSource(tmp_path)
     first = next(src.frames(70, 71))
     assert np.array_equal(first, cv2.imread(str(tmp_path / "f0070.png"), cv2.IMREAD_GRAYSCALE))
@@ -408,3 +414,20 @@ def test_chunked_tracking_keeps_ids_across_chunks(tmp_path):
     _, ids = linear_sum_assignment(np.linalg.norm(pos[0][:, None] - gt[0][None], axis=-1).T)
     err = np.linalg.norm(pos[:, ids] - gt, axis=-1)
     assert np.percentile(err, 99) < 2.0  # the same fish keeps its id through every chunk
+
+
+def test_fit_motion_two_passes_use_the_fitted_parameters(tmp_path, caplog):
+    import logging
+
+    from zf3d.io.video import FrameSource
+
+    _circling_video(tmp_path, 200)
+    with caplog.at_level(logging.INFO, logger="zf3d.track2d"):
+        df = track_source(FrameSource(tmp_path), 3, {"particles": 60, "fit_motion": True})
+    assert (df.groupby("frame").size() == 3).all()
+    fitted = [r for r in caplog.records if "fitted on the first pass" in r.getMessage()]
+    assert len(fitted) == 1
+    # the second pass ran with the fitted step spread (the fish here move 6 px per frame
+    # along a smooth circle: nothing like the paper's sigma_v of 3.885 px)
+    sigma_v = fitted[0].args[1]["sigma_v_px"]
+    assert 0 < sigma_v < DEFAULTS["sigma_v_px"]
