@@ -85,6 +85,7 @@ LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
 MAX_STEP_GAIN = 1.5  # L_t is clipped to [0, MAX_STEP_GAIN * max(last three steps)]
+TURN_MAX_DEG = 90.0  # a larger heading change in one frame is a head / tail flip
 MOTION_MODELS = ("hybrid", "uniform")  # "uniform": constant velocity (the paper's Fig. 5)
 BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers from bad predictions)
 SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
@@ -226,7 +227,10 @@ def motion_means(
         return steps[..., 0].copy(), np.zeros(ang_hist.shape[:-1])
     if model != "hybrid":
         raise Zf3dError(f"track2d.motion_model = {model!r}: must be one of {MOTION_MODELS}")
-    turn = turn_decay * wrap180(ang_hist[..., 0] - ang_hist[..., 1])
+    change = wrap180(ang_hist[..., 0] - ang_hist[..., 1])
+    # A change of heading beyond TURN_MAX_DEG in one frame is a head / tail flip of the
+    # resolved axis, not a turn: extrapolating it would throw the particles sideways.
+    turn = np.where(np.abs(change) <= TURN_MAX_DEG, turn_decay * change, 0.0)
     return predict_step_length(steps), turn
 
 

@@ -431,3 +431,12 @@ def test_fit_motion_two_passes_use_the_fitted_parameters(tmp_path, caplog):
     # along a smooth circle: nothing like the paper's sigma_v of 3.885 px)
     sigma_v = fitted[0].args[1]["sigma_v_px"]
     assert 0 < sigma_v < DEFAULTS["sigma_v_px"]
+
+
+def test_turn_prediction_ignores_head_tail_flips():
+    from zf3d.track2d import motion_means
+
+    steps = np.full((3, 3), 2.0)
+    ang = np.array([[30.0, 10.0], [170.0, -10.0], [-100.0, 85.0]])  # turn, flip, flip
+    _, turn = motion_means(steps, ang, "hybrid", 0.5)
+    np.testing.assert_allclose(turn, [10.0, 0.0, 0.0])
