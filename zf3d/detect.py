@@ -18,7 +18,21 @@ from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
-BLOB_COLUMNS = ["label", "x", "y", "area", "major", "minor", "angle", "x0", "y0", "x1", "y1"]
+BLOB_COLUMNS = [
+    "label",
+    "x",
+    "y",
+    "area",
+    "major",
+    "minor",
+    "angle",
+    "skew",
+    "bend",
+    "x0",
+    "y0",
+    "x1",
+    "y1",
+]
 SPLIT_LEVELS = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0)  # threshold multipliers tried on a merged blob
 
 
@@ -240,7 +254,9 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
         0 = background, 1..k = kept blobs (renumbered contiguously).
     blobs : DataFrame
         One row per kept blob, in label order: ``label, x, y`` (centroid, px), ``area`` (px),
-        ``major, minor`` (full axes, px), ``angle`` (deg, (-90, 90]).
+        ``major, minor`` (full axes, px), ``angle`` (deg, (-90, 90]), ``skew`` and ``bend``
+        (head / tail asymmetry and body bend along ``angle``, dimensionless and rad; see
+        :func:`_shape_moments`), bounding box ``x0, y0, x1, y1`` (px, end exclusive).
     """
     mask = np.asarray(mask)
     if mask.ndim != 2:
@@ -299,6 +315,7 @@ def _blob_rows(xs: np.ndarray, ys: np.ndarray, lv: np.ndarray, k: int) -> pd.Dat
     cx, cy, major, minor, angle = ellipse_from_moments(
         cnt, bc(dx), bc(dy), bc(dx * dx), bc(dx * dy), bc(dy * dy)
     )
+    skew, bend = _shape_moments(dx, dy, lv, cx, cy, angle, major, m)
     return pd.DataFrame(
         {
             "label": np.arange(1, k + 1, dtype=np.int32),
@@ -308,12 +325,43 @@ def _blob_rows(xs: np.ndarray, ys: np.ndarray, lv: np.ndarray, k: int) -> pd.Dat
             "major": major,
             "minor": minor,
             "angle": angle,
+            "skew": skew,
+            "bend": bend,
             "x0": lo_x[1:],
             "y0": lo_y[1:],
             "x1": hi_x[1:] + 1,
             "y1": hi_y[1:] + 1,
         }
     )
+
+
+def _shape_moments(dx, dy, lv, cx, cy, angle, major, m):
+    """Head / tail asymmetry and bend of each blob, in its own axis frame.
+
+    ``u`` runs along ``angle``, ``v`` at ``angle + 90`` deg. ``skew`` is the third
+    standardised moment of ``u``: a fish's mass sits at its thick head end, so the long
+    tail of the distribution, and a positive skew, points at the tail. ``bend`` is the
+    fitted curvature ``c`` of ``v = c (u^2 - <u^2>)`` times twice the major axis, about the
+    angle (rad) that a body bent along a circular arc spans: both body ends lie on the
+    ``+v`` side for ``bend > 0``. Both are 0 for blobs of fewer than 6 pixels.
+    """
+    t = np.radians(angle)
+    ct, st = np.cos(t)[lv - 1], np.sin(t)[lv - 1]
+    x, y = dx - cx[lv - 1], dy - cy[lv - 1]
+    u = x * ct + y * st
+    v = -x * st + y * ct
+    n = np.maximum(np.bincount(lv, minlength=m)[1:], 1)
+
+    def mean(w):
+        return np.bincount(lv, weights=w, minlength=m)[1:] / n
+
+    u2 = u * u
+    mu2 = mean(u2)
+    skew = mean(u2 * u) / np.maximum(mu2, 1e-9) ** 1.5
+    w = u2 - mu2[lv - 1]
+    bend = 2.0 * mean(v * w) / np.maximum(mean(w * w), 1e-9) * major
+    small = n < 6
+    return np.where(small, 0.0, skew), np.where(small, 0.0, bend)
 
 
 def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:

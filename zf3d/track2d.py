@@ -86,6 +86,8 @@ JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
 MAX_STEP_GAIN = 1.5  # L_t is clipped to [0, MAX_STEP_GAIN * max(last three steps)]
 TURN_MAX_DEG = 90.0  # a larger heading change in one frame is a head / tail flip
+SKEW_MIN = 0.1  # |blob skew| below this: the body shape does not tell head from tail
+BEND_MIN = 0.1  # |body bend| below this (rad): the fish is straight, no predicted turn
 MOTION_MODELS = ("hybrid", "uniform")  # "uniform": constant velocity (the paper's Fig. 5)
 BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers from bad predictions)
 SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
@@ -175,6 +177,28 @@ def head_direction(axis_deg: np.ndarray, ref_deg: np.ndarray) -> np.ndarray:
     return wrap180(np.where(flip, axis + 180.0, axis))
 
 
+def shape_head(axis_deg: np.ndarray, skew: np.ndarray) -> np.ndarray:
+    """Head direction of single-fish blobs from their mass asymmetry.
+
+    A fish is thickest at the head, so the pixels' distribution along the body axis has
+    its long tail at the tail end (:func:`zf3d.detect.find_blobs` ``skew`` > 0 towards
+    ``axis_deg``).
+
+    Parameters
+    ----------
+    axis_deg, skew : ndarray, shape (n,)
+        Blob axis (deg) and skew along it.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Head direction, deg in (-180, 180]; NaN where ``|skew| < SKEW_MIN`` (undecided).
+    """
+    axis, skew = np.asarray(axis_deg, dtype=np.float64), np.asarray(skew, dtype=np.float64)
+    head = wrap180(np.where(skew > 0, axis + 180.0, axis))
+    return np.where(np.abs(skew) >= SKEW_MIN, head, np.nan)
+
+
 def predict_step_length(steps: np.ndarray) -> np.ndarray:
     """Step length of the third-order motion model, eq. (4).
 
@@ -198,7 +222,11 @@ def predict_step_length(steps: np.ndarray) -> np.ndarray:
 
 
 def motion_means(
-    steps: np.ndarray, ang_hist: np.ndarray, model: str, turn_decay: float
+    steps: np.ndarray,
+    ang_hist: np.ndarray,
+    model: str,
+    turn_decay: float,
+    bend: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted step length and turn per fish for a motion model.
 
@@ -210,11 +238,16 @@ def motion_means(
         The last two head directions, most recent first, deg.
     model : {"hybrid", "uniform"}
         ``"hybrid"``: third-order step model, eq. (4), and attenuated turn
-        ``turn_decay (delta_{t-1} - delta_{t-2})``, eq. (6). ``"uniform"``: constant
-        velocity, the last step along the last head direction (the paper's Fig. 5
-        comparison).
+        ``+-turn_decay |delta_{t-1} - delta_{t-2}|``, eq. (6), turning to the side the
+        body is bent to. ``"uniform"``: constant velocity, the last step along the last
+        head direction (the paper's Fig. 5 comparison).
     turn_decay : float
         Attenuation constant ``d`` of eq. (6).
+    bend : ndarray, shape (n,), optional
+        Body bend in the head's frame, rad (> 0: bent, and turning, towards increasing
+        angles). A straight body (``|bend| < BEND_MIN``) predicts no turn, as the paper's
+        fish only turn with a bent body. NaN, or no ``bend`` at all (point detections
+        without a body): the sign of the last heading change instead.
 
     Returns
     -------
@@ -231,6 +264,10 @@ def motion_means(
     # A change of heading beyond TURN_MAX_DEG in one frame is a head / tail flip of the
     # resolved axis, not a turn: extrapolating it would throw the particles sideways.
     turn = np.where(np.abs(change) <= TURN_MAX_DEG, turn_decay * change, 0.0)
+    if bend is not None:
+        bend = np.broadcast_to(np.asarray(bend, dtype=np.float64), turn.shape)
+        side = np.where(np.abs(bend) >= BEND_MIN, np.sign(bend), 0.0)
+        turn = np.where(np.isnan(bend), turn, side * np.abs(turn))
     return predict_step_length(steps), turn
 
 
@@ -754,6 +791,11 @@ class ParticleTracker:
         self.a_last, self.b_last = self.a.copy(), self.b.copy()
         self.n_obs = single[np.repeat(np.flatnonzero(count), count[count > 0])].astype(float)
         self.head = wrap180(np.asarray(ang, float))
+        if "skew" in blobs:
+            sk = np.repeat(blobs["skew"].to_numpy(float)[count > 0], count[count > 0])
+            by_shape = shape_head(self.head, np.where(self.n_obs > 0, sk, 0.0))
+            self.head = np.where(np.isnan(by_shape), self.head, by_shape)
+        self.bend = np.full(n, np.nan if "bend" not in blobs else 0.0)
         self.pos_hist = np.repeat(est[:, None, :], self.HIST, axis=1)  # (n, H, 2), [0] newest
         self.ang_hist = np.repeat(self.head[:, None], 2, axis=1)  # (n, 2)
         self.hist_len = np.ones(n, dtype=np.int64)
@@ -807,7 +849,7 @@ class ParticleTracker:
         # ---- predict
         steps = np.linalg.norm(np.diff(self.pos_hist, axis=1), axis=-1)  # (n, 3) newest first
         step_mean, turn_mean = motion_means(
-            steps, self.ang_hist, p["motion_model"], p["turn_decay"]
+            steps, self.ang_hist, p["motion_model"], p["turn_decay"], self.bend
         )
         short = self.hist_len < self.HIST
         step_mean = np.where(short, 0.0, step_mean)
@@ -903,11 +945,26 @@ class ParticleTracker:
             major[isolated] = blobs["major"].to_numpy(float)[k]
             minor[isolated] = blobs["minor"].to_numpy(float)[k]
             coasting[isolated] = False
-        # head / tail from the motion direction, else the previous head
+        # head / tail: from the body shape of a single fish; else the motion direction;
+        # else, at rest or merged (where the estimate's motion is unreliable), the
+        # previous head
         motion = est - self.pos_hist[:, 0]
         moving = np.hypot(motion[:, 0], motion[:, 1]) > HEAD_MIN_STEP_PX
+        moving &= n_in_blob <= 1
         ref = np.where(moving, np.degrees(np.arctan2(motion[:, 1], motion[:, 0])), self.head)
         head = head_direction(axis, ref)
+        has_shape = "skew" in blobs and "bend" in blobs
+        if isolated.any() and has_shape:
+            k = assigned[isolated]
+            by_shape = shape_head(axis[isolated], blobs["skew"].to_numpy(float)[k])
+            head[isolated] = np.where(np.isnan(by_shape), head[isolated], by_shape)
+        # body bend in the head's frame; a merged fish's bend is not measured: no turn
+        if has_shape:
+            self.bend = np.zeros(n)
+            if isolated.any():
+                along = np.abs(wrap180(head[isolated] - axis[isolated])) <= 90.0
+                bend = blobs["bend"].to_numpy(float)[assigned[isolated]]
+                self.bend[isolated] = np.where(along, bend, -bend)
 
         # ---- appearance: running mean length / width of isolated, single-sized blobs
         if isolated.any():
@@ -1153,10 +1210,17 @@ def detection_observations(
         labels = remap[labels]
         blobs = blob_table(labels, int(present.size))
         if present.size:
-            # the detected points and shapes, not the centroids of the drawn pixels
+            # the detected points and shapes, not the centroids of the drawn pixels; a
+            # drawn ellipse has no head / tail asymmetry or bend to measure
             arr = np.asarray(rows, dtype=np.float64)[present - 1]
             blobs = blobs.assign(
-                x=arr[:, 0], y=arr[:, 1], major=arr[:, 2], minor=arr[:, 3], angle=arr[:, 4]
+                x=arr[:, 0],
+                y=arr[:, 1],
+                major=arr[:, 2],
+                minor=arr[:, 3],
+                angle=arr[:, 4],
+                skew=np.nan,
+                bend=np.nan,
             )
         yield labels, blobs
 

@@ -147,3 +147,41 @@ def test_split_blobs_separates_touching_bodies():
     # the lone fish is not cut into body and tail, even when tried
     lab3, b3 = split_blobs(diff, labels, blobs, 25, 1.0, 15)
     assert len(b3) == 3
+
+
+def _fish_mask(heading_deg, kappa, shape=(140, 180), length=40.0, width=8.0):
+    """A tapered fish body (thick head) whose spine bends at ``kappa`` rad/px, as a mask.
+
+    The tangent turns by ``-kappa`` per px from the head backwards: for ``kappa > 0`` the
+    fish swims along a curve of increasing angle (a turn to the side it is bent to).
+    """
+    from zf3d.synth import _draw_body, width_profile
+
+    s = np.linspace(0.0, length, 41)
+    phi = np.radians(heading_deg) - kappa * s
+    d = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+    steps = 0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None]
+    pts = -np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+    pts += np.array([shape[1] / 2, shape[0] / 2]) - pts.mean(axis=0)
+    cov = np.zeros(shape, np.float32)
+    _draw_body(cov, pts, 0.5 * width * width_profile(s / length))
+    return cov > 0.5
+
+
+@pytest.mark.parametrize("heading", [0.0, 35.0, 100.0, -150.0, 180.0])
+@pytest.mark.parametrize("kappa", [-0.02, 0.0, 0.02])
+def test_blob_skew_gives_head_and_bend_gives_turn_side(heading, kappa):
+    from zf3d.track2d import shape_head, wrap180
+
+    _, blobs = find_blobs(_fish_mask(heading, kappa), 5)
+    assert len(blobs) == 1
+    r = blobs.iloc[0]
+    head = shape_head(np.array([r["angle"]]), np.array([r["skew"]]))[0]
+    assert abs(wrap180(head - heading)) < 25.0  # the spine's mean direction, not the head's
+    along = abs(wrap180(head - r["angle"])) <= 90.0
+    bend = r["bend"] if along else -r["bend"]
+    if kappa == 0.0:
+        assert abs(bend) < 0.1
+    else:  # 40 px at 0.02 rad/px: an arc of 0.8 rad
+        assert np.sign(bend) == np.sign(kappa)
+        assert 0.4 < abs(bend) < 1.2

@@ -328,7 +328,7 @@ def test_fasttrack_real_data():
     assert (df.groupby("frame").size() == 14).all()
     assert df["frame"].nunique() == 200
     ref = pd.read_csv(DATA / "fasttrack" / "tracking.txt", sep="\t")
-    within, pairs = [], []
+    within, pairs, head_err = [], [], []
     for f, g in ref.groupby("imageNumber"):
         e = df[df.frame == f]
         d = np.linalg.norm(
@@ -339,7 +339,11 @@ def test_fasttrack_real_data():
         pairs += [(e.id.iloc[i], g.id.iloc[j]) for i, j, o in zip(r, c, ok, strict=True) if o]
         if len(g) == 14:
             within.append(ok.mean())
+        ref_head = np.degrees(np.arctan2(g.yHead - g.yTail, g.xHead - g.xTail).to_numpy())
+        head_err += list(wrap180(e.angle.to_numpy()[r[ok]] - ref_head[c[ok]]))
     assert np.mean(within) >= 0.9
+    # head / tail: the reference's tail -> head direction (measured 0.993 over 8 seeds)
+    assert np.mean(np.abs(head_err) < 90.0) >= 0.97
     # identity: share of matched points whose reference id is their tracker id's majority
     p = pd.DataFrame(pairs, columns=["tid", "rid"])
     major = p.groupby("tid")["rid"].agg(lambda s: s.value_counts().index[0])
@@ -440,3 +444,16 @@ def test_turn_prediction_ignores_head_tail_flips():
     ang = np.array([[30.0, 10.0], [170.0, -10.0], [-100.0, 85.0]])  # turn, flip, flip
     _, turn = motion_means(steps, ang, "hybrid", 0.5)
     np.testing.assert_allclose(turn, [10.0, 0.0, 0.0])
+
+
+def test_turn_side_comes_from_the_body_bend():
+    from zf3d.track2d import BEND_MIN, motion_means
+
+    steps = np.full((4, 3), 2.0)
+    ang = np.array([[30.0, 10.0], [30.0, 10.0], [30.0, 10.0], [30.0, 10.0]])  # change +20
+    bend = np.array([0.5, -0.5, 0.5 * BEND_MIN, np.nan])  # left, right, straight, unknown
+    _, turn = motion_means(steps, ang, "hybrid", 0.5, bend)
+    # eq. (6): magnitude d |change|, side of the bend; straight: no turn; unknown: the change
+    np.testing.assert_allclose(turn, [10.0, -10.0, 0.0, 10.0])
+    _, turn = motion_means(steps, ang, "uniform", 0.5, bend)
+    np.testing.assert_allclose(turn, 0.0)
