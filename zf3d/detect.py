@@ -133,7 +133,11 @@ def foreground_mask(
 
 def mask_from_contrast(diff: np.ndarray, threshold: float, open_size: int = 2) -> np.ndarray:
     """The foreground mask of :func:`foreground_mask` from a precomputed :func:`contrast`."""
-    mask = (diff > threshold).astype(np.uint8)
+    # cv2.threshold on uint8 is several times faster than numpy's comparison + cast
+    if diff.dtype == np.uint8 and threshold >= 0:
+        mask = cv2.threshold(diff, min(float(np.floor(threshold)), 255.0), 1, cv2.THRESH_BINARY)[1]
+    else:
+        mask = (diff > threshold).astype(np.uint8)
     if open_size > 1:
         # erode and dilate with opposite anchors so that even-sized kernels do not shift
         k = np.ones((open_size, open_size), np.uint8)

@@ -385,6 +385,44 @@ def ellipse_points(
     return out
 
 
+def pad_labels(labels: np.ndarray) -> np.ndarray:
+    """A label image with a one-pixel border of background, for :func:`lookup_padded`.
+
+    Parameters
+    ----------
+    labels : ndarray, shape (h, w), int
+
+    Returns
+    -------
+    ndarray, shape (h + 2, w + 2), int32
+    """
+    h, w = labels.shape
+    padded = np.zeros((h + 2, w + 2), dtype=np.int32)
+    padded[1:-1, 1:-1] = labels
+    return padded
+
+
+def lookup_padded(padded: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Labels at rounded points of a :func:`pad_labels` image; points outside read 0.
+
+    Parameters
+    ----------
+    padded : ndarray, shape (h + 2, w + 2), int32
+    pts : ndarray, shape (..., 2)
+        ``(x, y)`` points in the unpadded image, px.
+
+    Returns
+    -------
+    ndarray, shape ``pts.shape[:-1]``, int32
+    """
+    h, w = padded.shape[0] - 2, padded.shape[1] - 2
+    # A point clipped to [-1, w] x [-1, h] lands on the border when it is outside, so no
+    # mask is needed; + 1.5 then truncation = rounding, shifted by the border.
+    xi = (np.clip(pts[..., 0], -1.0, w) + 1.5).astype(np.int32)
+    yi = (np.clip(pts[..., 1], -1.0, h) + 1.5).astype(np.int32)
+    return padded.ravel().take(yi * (w + 2) + xi)
+
+
 def lookup_labels(labels: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Label image values at rounded points; points outside the image read 0 (background).
 
@@ -398,15 +436,7 @@ def lookup_labels(labels: np.ndarray, pts: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape ``pts.shape[:-1]``, int32
     """
-    h, w = labels.shape
-    # Read a copy of the image with a one-pixel border of background: a point clipped to
-    # [-1, w] x [-1, h] then lands on the border when it is outside, so no mask is needed.
-    padded = np.zeros((h + 2, w + 2), dtype=np.int32)
-    padded[1:-1, 1:-1] = labels
-    # + 1.5 then truncation = rounding to the nearest pixel, shifted by the border
-    xi = (np.clip(pts[..., 0], -1.0, w) + 1.5).astype(np.int32)
-    yi = (np.clip(pts[..., 1], -1.0, h) + 1.5).astype(np.int32)
-    return padded.ravel().take(yi * (w + 2) + xi)
+    return lookup_padded(pad_labels(labels), pts)
 
 
 def weigh(point_labels: np.ndarray, blob_label: np.ndarray) -> np.ndarray:
@@ -861,7 +891,8 @@ class ParticleTracker:
 
         # ---- score particles against blobs, assign fish to blobs
         pts = ellipse_points(self.pos, self.a[:, None], self.b[:, None], self.delta, self.unit)
-        plab = lookup_labels(labels, pts)  # (n, P, m)
+        padded = pad_labels(labels)  # once per frame
+        plab = lookup_padded(padded, pts)  # (n, P, m)
         assigned = np.full(n, -1, dtype=np.int64)
         if K:
             S = blob_scores(plab, K)
@@ -907,7 +938,7 @@ class ParticleTracker:
                         fpos = fpos + ANNEAL_PX * rng.standard_normal(fpos.shape)
                         fdel = wrap180(fdel + ANNEAL_DEG * rng.standard_normal(fdel.shape))
                         fpts = ellipse_points(fpos, fa[:, None], fb[:, None], fdel, self.unit)
-                        on = lookup_labels(labels, fpts) == k + 1
+                        on = lookup_padded(padded, fpts) == k + 1
                     wj, cj, aj = joint_weights(
                         fpos,
                         fdel,

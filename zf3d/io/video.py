@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -10,6 +12,56 @@ import numpy as np
 
 from zf3d.errors import Zf3dError
 from zf3d.io.experiment import image_files
+
+PREFETCH_FRAMES = 8  # frames decoded ahead in a thread (OpenCV releases the GIL)
+SEEK_MIN_GAP = 250  # sample(): seek rather than decode through gaps longer than this
+
+
+def prefetch(frames: Iterator[np.ndarray], depth: int = PREFETCH_FRAMES) -> Iterator[np.ndarray]:
+    """Run a frame iterator in a background thread, ``depth`` frames ahead.
+
+    Decoding then overlaps the caller's work on a second core. Exceptions of the
+    iterator are re-raised in the caller; closing the returned generator stops the thread.
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(int(depth), 1))
+    stop = threading.Event()
+    done = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for f in frames:
+                if not put(f):
+                    return
+            put(done)
+        except BaseException as exc:  # handed to the consumer
+            put(exc)
+        finally:
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
+
+    thread = threading.Thread(target=work, name="zf3d-decode", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
 
 
 class FrameSource:
@@ -81,8 +133,12 @@ class FrameSource:
 
         Videos are decoded from the first frame (frames before ``start`` are grabbed, not
         converted): exact frame numbers whatever the codec's keyframes, at the price of
-        decoding, which is far faster than tracking.
+        decoding, which is far faster than tracking. Decoding runs in a thread, a few
+        frames ahead (:func:`prefetch`).
         """
+        return prefetch(self._frames(start, stop))
+
+    def _frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         stop = self.n_frames if stop is None else min(stop, self.n_frames)
         if self._files is not None:
             for f in self._files[start:stop]:
@@ -114,9 +170,23 @@ class FrameSource:
         if self._files is not None:
             return np.stack([self._read_image(self._files[i]) for i in sorted(wanted)])
         out = []
-        for i, frame in enumerate(self):
-            if i in wanted:
-                out.append(frame)
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            pos = 0  # index of the next frame the capture returns
+            for i in sorted(wanted):
+                # a long gap: seek (to a nearby keyframe, then decode); any frame near i
+                # serves a background estimate. A short one: grab without converting.
+                if i - pos > SEEK_MIN_GAP and cap.set(cv2.CAP_PROP_POS_FRAMES, i):
+                    pos = i
+                while pos < i and cap.grab():
+                    pos += 1
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                pos += 1
+                out.append(frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+        finally:
+            cap.release()
         if not out:
             raise Zf3dError(f"{self.path}: no frames could be decoded")
         return np.stack(out)
