@@ -426,7 +426,9 @@ def cmd_evaluate(a) -> None:
 
     res = read_table(a.result, ["frame", "id", "x", "y"])
     gt = read_table(a.gt, ["frame", "id", "x", "y"])
-    metrics = evaluate(res, gt, a.threshold, frames=a.frames)
+    if a.n_objects is not None and a.n_objects < 1:
+        raise Zf3dError(f"--n-objects {a.n_objects}: must be a positive number of objects")
+    metrics = evaluate(res, gt, a.threshold, frames=a.frames, n_objects=a.n_objects)
     print(format_table(metrics))
     if a.json:
         _write_json({"result": str(a.result), "gt": str(a.gt), **metrics}, Path(a.json))
@@ -622,6 +624,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["all", "gt"],
         default="all",
         help="score all frames or only the truth's",
+    )
+    p.add_argument(
+        "--n-objects",
+        type=int,
+        help="known number of objects: in frames where GT has fewer, as many unmatched "
+        "predictions are not scored (objects the truth leaves out, e.g. during crossings)",
     )
 
     p = stage(

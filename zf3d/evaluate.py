@@ -12,6 +12,7 @@ import logging
 import motmetrics as mm
 import numpy as np
 import pandas as pd
+from scipy.optimize import linear_sum_assignment
 
 from zf3d.errors import Zf3dError
 
@@ -39,8 +40,51 @@ def position_columns(result: pd.DataFrame, gt: pd.DataFrame) -> list[str]:
     return ["x", "y", "z"] if "z" in result.columns and "z" in gt.columns else ["x", "y"]
 
 
+def gap_predictions(
+    res_xy: np.ndarray, gt_xy: np.ndarray, threshold: float, n_missing: int
+) -> np.ndarray:
+    """Predictions that stand for objects the truth leaves out of a frame.
+
+    The predictions that an optimal one-to-one matching (distance < ``threshold``) leaves
+    unmatched, at most ``n_missing`` of them, farthest from any truth point first.
+
+    Parameters
+    ----------
+    res_xy : ndarray, shape (n_res, d)
+    gt_xy : ndarray, shape (n_gt, d)
+    threshold : float
+    n_missing : int
+        Objects known to be present but absent from the truth in this frame.
+
+    Returns
+    -------
+    ndarray, shape (n_res,), bool
+        True for the predictions to leave out of the scoring.
+    """
+    out = np.zeros(len(res_xy), dtype=bool)
+    if n_missing <= 0 or len(res_xy) == 0:
+        return out
+    if len(gt_xy) == 0:
+        nearest = np.full(len(res_xy), np.inf)
+        unmatched = np.arange(len(res_xy))
+    else:
+        d = np.linalg.norm(res_xy[:, None, :] - gt_xy[None, :, :], axis=-1)
+        big = threshold * 1e3 + d.max()
+        r, c = linear_sum_assignment(np.where(d < threshold, d, big))
+        matched = r[d[r, c] < threshold]
+        unmatched = np.setdiff1d(np.arange(len(res_xy)), matched)
+        nearest = d.min(axis=1)
+    far_first = unmatched[np.argsort(-nearest[unmatched], kind="stable")]
+    out[far_first[:n_missing]] = True
+    return out
+
+
 def accumulate(
-    result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: str = "all"
+    result: pd.DataFrame,
+    gt: pd.DataFrame,
+    threshold: float,
+    frames: str = "all",
+    n_objects: int | None = None,
 ) -> mm.MOTAccumulator:
     """Build a motmetrics accumulator frame by frame.
 
@@ -53,6 +97,13 @@ def accumulate(
     frames : {"all", "gt"}
         Score every frame of either table, or only the frames the truth has (for references
         with gaps, e.g. crossings left out).
+    n_objects : int, optional
+        The known number of objects. In a frame where the truth has ``k < n_objects``
+        points, up to ``n_objects - k`` predictions without a truth point within
+        ``threshold`` are left out (:func:`gap_predictions`): they are the objects the
+        truth omits there (e.g. fish during a crossing), neither false positives nor
+        identity errors, as in the ignore regions of the MOTChallenge benchmarks.
+        Default: every prediction counts.
     """
     if threshold <= 0:
         raise Zf3dError(f"--threshold must be positive, got {threshold}")
@@ -69,6 +120,11 @@ def accumulate(
     for f in all_frames:
         g = gt_by.get(f, empty)
         r = res_by.get(f, empty)
+        if n_objects is not None and len(g) < n_objects and len(r):
+            skip = gap_predictions(
+                r[cols].to_numpy(float), g[cols].to_numpy(float), threshold, n_objects - len(g)
+            )
+            r = r[~skip]
         # norm2squared_matrix returns squared distances (NaN beyond max_d2): take the root
         # so MOTP is in the tables' units.
         d2 = mm.distances.norm2squared_matrix(
@@ -78,8 +134,16 @@ def accumulate(
     return acc
 
 
-def evaluate(result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: str = "all") -> dict:
+def evaluate(
+    result: pd.DataFrame,
+    gt: pd.DataFrame,
+    threshold: float,
+    frames: str = "all",
+    n_objects: int | None = None,
+) -> dict:
     """Compute MOTA, MOTP, IDF1, ID switches, MT, ML, FP, FN and more.
+
+    ``threshold``, ``frames`` and ``n_objects`` as in :func:`accumulate`.
 
     Returns
     -------
@@ -87,7 +151,7 @@ def evaluate(result: pd.DataFrame, gt: pd.DataFrame, threshold: float, frames: s
         Metric name (``mota``, ``idf1``, ``num_switches``, ...) to value; plus ``dims``
         (2 or 3) and ``threshold``. MOTP is the mean distance of matches (mm or px).
     """
-    acc = accumulate(result, gt, threshold, frames=frames)
+    acc = accumulate(result, gt, threshold, frames=frames, n_objects=n_objects)
     mh = mm.metrics.create()
     summary = mh.compute(acc, metrics=list(METRICS), name="result")
     out = {k: _plain(summary.loc["result", k]) for k in METRICS}

@@ -59,3 +59,24 @@ def test_nan_positions_are_ignored():
     res = gt.copy()
     res.loc[0, "x"] = np.nan
     assert evaluate(res, gt, 5)["num_misses"] == 1
+
+
+def test_predictions_in_reference_gaps_can_be_left_out():
+    from zf3d.evaluate import gap_predictions
+
+    # 3 fish; frame 1's truth leaves out fish 2 (e.g. merged), the tracker still reports it
+    gt = pd.DataFrame(
+        {"frame": [0, 0, 0, 1, 1], "id": [0, 1, 2, 0, 1], "x": [0.0, 50, 100, 1, 51], "y": 0.0}
+    )
+    res = pd.DataFrame(
+        {"frame": [0, 0, 0, 1, 1, 1], "id": [7, 8, 9, 7, 8, 9], "x": [0.0, 50, 100, 1, 51, 99]}
+    ).assign(y=0.0)
+    strict = evaluate(res, gt, 5.0)
+    assert strict["num_false_positives"] == 1 and strict["idf1"] < 1.0
+    ignored = evaluate(res, gt, 5.0, n_objects=3)
+    assert ignored["num_false_positives"] == 0 and ignored["idf1"] == 1.0
+    # only as many as the truth misses, the farthest from any truth point first
+    skip = gap_predictions(np.array([[0.0, 0], [30, 0], [90, 0]]), np.array([[0.0, 0]]), 5.0, 1)
+    assert skip.tolist() == [False, False, True]
+    # a wrong position near a truth point is still an error when nothing is missing
+    assert not gap_predictions(np.array([[9.0, 0]]), np.array([[0.0, 0]]), 5.0, 0).any()
