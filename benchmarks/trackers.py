@@ -85,22 +85,31 @@ def _detection_runs(gt: pd.DataFrame, n: int, nn_gate: float, seed: int):
     ]
 
 
-def _score(name, runs, gt, threshold, frames, n_frames, seeds):
-    """Score every tracker; the random ones once per tracker seed 0..seeds-1."""
+def _score(name, runs, gt, threshold, frames, n_frames, seeds, scorings=(("", None),)):
+    """Score every tracker; the random ones once per tracker seed 0..seeds-1.
+
+    ``scorings``: (set-name suffix, ``n_objects`` of :func:`zf3d.evaluate.evaluate`) pairs;
+    each gives its own rows from the same runs.
+    """
     from zf3d.evaluate import evaluate
 
     rows = []
     for tracker, fn, random in runs:
-        ms, fps, ids = [], [], []
+        ms = {suffix: [] for suffix, _ in scorings}
+        fps, ids = [], []
         for seed in range(seeds if random else 1):
             t0 = time.perf_counter()
             df = fn(seed)
             dt = time.perf_counter() - t0
-            ms.append(evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames=frames))
+            for suffix, n_obj in scorings:
+                ms[suffix].append(
+                    evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames, n_obj)
+                )
             fps.append(n_frames / dt)
             ids.append(int(df["id"].nunique()))
             print(f"  {name} / {tracker} / seed {seed}: done in {dt:.1f} s", file=sys.stderr)
-        rows.append((name, tracker, ms, sum(fps) / len(fps), max(ids)))
+        for suffix, _ in scorings:
+            rows.append((name + suffix, tracker, ms[suffix], sum(fps) / len(fps), max(ids)))
     return rows
 
 
@@ -177,10 +186,13 @@ def main() -> None:
         notes.append(
             f"FastTrack reference: {len(gt)} points of {14 * n_img} fish-frames "
             f"({n_img - gt['frame'].nunique()} frames absent, {full} frames with all 14 fish); "
-            "scored with frames='gt': frames absent from the reference are not scored; in a "
-            "scored frame a tracker point with no reference point within 5 px (e.g. a fish the "
-            "reference left out during a crossing) counts as a false positive, so MOTA is a "
-            "lower bound there; IDF1 counts it as an unmatched prediction."
+            "scored with frames='gt': frames absent from the reference are not scored. The "
+            "reference leaves out fish during crossings, so in a scored frame with k < 14 "
+            "reference points: **gaps ignored** (n_objects=14, as MOTChallenge ignore "
+            "regions): up to 14 - k tracker points with no reference point within 5 px are "
+            "not scored; **strict**: they count as false positives (MOTA) and unmatched "
+            f"predictions (IDF1), which caps a perfect tracker's IDF1 at "
+            f"{2 * len(gt) / (len(gt) + 14 * n_img):.3f}."
         )
         rows += _score(
             f"FastTrack 14 fish, {n_img} frames",
@@ -190,6 +202,7 @@ def main() -> None:
             "gt",
             n_img,
             a.tracker_seeds,
+            scorings=((", gaps ignored", 14), (", strict", None)),
         )
     lines = [
         f"zf3d 2D trackers vs baselines, {time.strftime('%Y-%m-%d')}, "
