@@ -5,12 +5,15 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 SYSLIBS := libusb-1.0-0 libvulkan1 mesa-vulkan-drivers
+TESTLIBS := chromium
 DEMO    := examples/demo
 
-.PHONY: demo test lint clean-demo syslibs
+.PHONY: demo test lint clean-demo syslibs testlibs
 
-syslibs:
-	@missing=""; for p in $(SYSLIBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+# Debian packages the Python wheels need (SYSLIBS) and the report test's browser (TESTLIBS)
+syslibs testlibs: PKGS = $(if $(filter testlibs,$@),$(TESTLIBS),$(SYSLIBS))
+syslibs testlibs:
+	@missing=""; for p in $(PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing system libraries:$$missing"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO=sudo; fi; \
@@ -33,7 +36,7 @@ demo: $(STAMP) $(DEMO)/experiment.yaml
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/snakemake --cores 2 --config experiments=$(DEMO) results=results
 	$(BIN)/zf3d evaluate results/demo/tracks3d.csv $(DEMO)/gt/tracks3d.csv --threshold 10
 
-test: $(STAMP)
+test: $(STAMP) testlibs
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/pytest -q
 
 lint: $(STAMP)

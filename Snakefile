@@ -26,6 +26,7 @@ include: "workflow/rules/calibrate.smk"
 include: "workflow/rules/track2d.smk"
 include: "workflow/rules/fuse3d.smk"
 include: "workflow/rules/export.smk"
+include: "workflow/rules/report.smk"
 
 
 rule all:

@@ -468,6 +468,43 @@ def cmd_import_3dzef(a) -> None:
     log.info("experiment written to %s; run: zf3d run %s --out RESULTS", out, out)
 
 
+def cmd_report(a) -> None:
+    from zf3d.io.experiment import load_experiment, load_yaml
+    from zf3d.io.tables import TRACKS2D_COLUMNS, TRACKS3D_COLUMNS, atomic_path, read_table
+    from zf3d.io.video import FrameSource
+    from zf3d.report import build_report
+
+    exp = load_experiment(a.experiment)
+    out = Path(a.out)
+    sources = [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)]
+    tracks2d = {
+        v: read_table(out / "tracks2d" / f"{v}.csv", TRACKS2D_COLUMNS)
+        for v in exp.views
+        if exp.video(v) is not None  # views from external detections are linked in 3D
+    }
+    t3 = out / "tracks3d.csv"
+    tracks3d = read_table(t3, TRACKS3D_COLUMNS) if exp.stereo and t3.is_file() else None
+    summary = out / "summary.csv"
+    calib = out / "calibration.yaml"
+    qc = out / "calibration_qc.png"
+    ev = out / "evaluation.json"
+    text = build_report(
+        exp.name,
+        exp.fish,
+        tracks2d,
+        tracks3d,
+        summary=pd.read_csv(summary) if summary.is_file() else None,
+        calibration=load_yaml(calib) if calib.is_file() else None,
+        calibration_png=qc.read_bytes() if qc.is_file() else None,
+        evaluation=json.loads(ev.read_text()) if ev.is_file() else None,
+        fps=exp.fps or next((s.fps for s in sources if s.fps), None),
+    )
+    dest = out / "report.html"
+    with atomic_path(dest) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    log.info("wrote %s (%.1f MB)", dest, dest.stat().st_size / 1e6)
+
+
 def cmd_run(a) -> None:
     from zf3d.io.experiment import load_experiment
 
@@ -630,6 +667,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="known number of objects: in frames where GT has fewer, as many unmatched "
         "predictions are not scored (objects the truth leaves out, e.g. during crossings)",
+    )
+
+    stage(
+        "report",
+        cmd_report,
+        "write the experiment's self-contained HTML QC report (OUT/report.html)",
     )
 
     p = stage(

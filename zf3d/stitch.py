@@ -302,6 +302,66 @@ def stitch(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
     return out.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
 
 
+def identity_decisions(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
+    """How sure each identity decision of a 2D track table is, from the motion alone.
+
+    At every tracklet boundary (a fish merged, coasted or was lost, then was alone again)
+    the continuation the table chose (the same id's next tracklet) is compared with every
+    other feasible continuation by the link cost of :func:`link_costs` (no ``pf_bonus``).
+
+    Parameters
+    ----------
+    df : DataFrame
+        ``frame, id, x, y, major, n_in_blob, coasting``, e.g. the output of :func:`stitch`.
+    params : dict, optional
+        ``max_gap_frames`` as in :data:`DEFAULTS`.
+
+    Returns
+    -------
+    DataFrame
+        One row per decision, by frame: ``frame`` (first frame of the continuation),
+        ``id``, ``gap_frames``, ``cost`` (nats, of the chosen link), ``best_other`` (the
+        cheapest other continuation, NaN if none), ``margin`` (``best_other - cost``;
+        small or negative: the motion barely supports, or contradicts, the identity),
+        ``n_alternatives``.
+    """
+    p = params_with_defaults(params)
+    cols = ["frame", "id", "gap_frames", "cost", "best_other", "margin", "n_alternatives"]
+    df = df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
+    lab = tracklet_labels(df) if len(df) else np.zeros(0, dtype=np.int64)
+    if lab.max(initial=-1) < 0:
+        return pd.DataFrame({c: [] for c in cols})
+    tab = _tracklet_table(df, lab)
+    first_of_id = tab.groupby("id")["t0"].transform("min") == tab["t0"]
+    last_of_id = tab.groupby("id")["t1"].transform("max") == tab["t1"]
+    ends, starts = tab[~last_of_id], tab[~first_of_id]
+    if not len(ends):
+        return pd.DataFrame({c: [] for c in cols})
+    stats = motion_statistics(df, lab)
+    cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), 0.0).toarray()
+    feasible = cost > 0  # stored costs are >= 1; absent entries are infeasible
+    chosen = (ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]) & (
+        ends.index.to_numpy()[:, None] + 1 == starts.index.to_numpy()[None, :]
+    )
+    rows = []
+    for i in range(len(ends)):
+        j = int(np.flatnonzero(chosen[i])[0])
+        alt = feasible[i] & ~chosen[i]
+        best = float(cost[i, alt].min()) if alt.any() else np.nan
+        rows.append(
+            (
+                int(starts["t0"].iat[j]),
+                int(ends["id"].iat[i]),
+                int(starts["t0"].iat[j] - ends["t1"].iat[i]),
+                float(cost[i, j]),
+                best,
+                best - float(cost[i, j]),
+                int(alt.sum()),
+            )
+        )
+    return pd.DataFrame(rows, columns=cols).sort_values(["frame", "id"]).reset_index(drop=True)
+
+
 def _fill_gaps(
     df: pd.DataFrame,
     lab: np.ndarray,

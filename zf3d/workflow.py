@@ -47,10 +47,22 @@ class Target:
         views = [f"tracks2d/{v}" for v in self.exp.views if self.exp.video(v) is not None]
         return (["tracks3d"] if self.exp.stereo else []) + views
 
+    def report_inputs(self) -> list[str]:
+        """What the report reads: tracks, summary, calibration, evaluation (when made)."""
+        o = self.out
+        files = [f"{o}/tracks2d/{v}.csv" for v in self.exp.views] + self.final_tracks()
+        files.append(f"{o}/summary.csv")
+        if self.calibrate:
+            files.append(f"{o}/calibration.yaml")
+        if self.has_gt3d if self.exp.stereo else self.has_gt2d:
+            files.append(f"{o}/evaluation.json")
+        return list(dict.fromkeys(files))
+
     def files(self) -> list[str]:
         """Every file of the output contract for this experiment."""
         o, e = self.out, self.exp
-        files = [f"{o}/tracks2d/{v}.csv" for v in e.views] + [f"{o}/summary.csv"]
+        files = [f"{o}/tracks2d/{v}.csv" for v in e.views]
+        files += [f"{o}/summary.csv", f"{o}/report.html"]
         for kind in self.export_kinds():
             files += [str(p) for p in export_paths(o, kind).values()]
         if self.calibrate:

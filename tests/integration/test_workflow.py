@@ -69,6 +69,8 @@ def test_stereo_output_contract(stereo_run):
         "tracks3d.nc",
         "tracks2d/top.parquet",
         "tracks2d/front.nc",
+        "report.html",
+        "logs/report.log",
     ]:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     t3 = pd.read_csv(out / "tracks3d.csv")
@@ -110,6 +112,8 @@ def test_mono_workflow(tmp_path):
     assert not (out / "tracks3d.csv").exists()
     m = json.loads((out / "evaluation.json").read_text())["top"]
     assert m["mota"] >= 0.85, m
+    report = (out / "report.html").read_text()
+    assert "monocular (2D)" in report and "Evaluation against the ground truth" in report
 
 
 def test_zf3d_run_writes_the_contract_into_out(tmp_path):

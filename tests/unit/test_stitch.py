@@ -87,3 +87,27 @@ def test_join_chunks_matches_ids_in_the_overlap():
         assert _id_at(out, 5, truth[5, i]) == _id_at(out, 28, truth[28, i])
     with pytest.raises(Zf3dError, match="share no frame"):
         join_chunks([df[df.frame < 10], df[df.frame > 20]])
+
+
+def test_identity_decisions_score_the_kept_continuation():
+    from zf3d.stitch import identity_decisions
+
+    right, _ = _crossing(swap=False)
+    wrong, _ = _crossing(swap=True)
+    d_right, d_wrong = identity_decisions(right), identity_decisions(wrong)
+    assert list(d_right.columns) == [
+        "frame",
+        "id",
+        "gap_frames",
+        "cost",
+        "best_other",
+        "margin",
+        "n_alternatives",
+    ]
+    assert len(d_right) == len(d_wrong) == 2  # one separation per fish
+    assert (d_right["frame"] == MERGE[-1] + 1).all()
+    assert (d_right["gap_frames"] == len(MERGE) + 1).all()
+    assert (d_right["n_alternatives"] == 1).all()
+    # the motion backs the right identities and contradicts the swapped ones, by as much
+    assert (d_right["margin"] > 5).all()
+    np.testing.assert_allclose(np.sort(d_wrong["margin"]), np.sort(-d_right["margin"]), atol=1e-6)
