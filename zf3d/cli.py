@@ -468,6 +468,23 @@ def cmd_import_3dzef(a) -> None:
     log.info("experiment written to %s; run: zf3d run %s --out RESULTS", out, out)
 
 
+def _up3d(meta_path: Path) -> tuple[float, float, float]:
+    """Up in the 3D frame: towards the first camera (assumed above the tank) in a camera
+    frame, +z in a world frame given by the experiment."""
+    from zf3d.io.experiment import load_yaml
+
+    meta = load_yaml(meta_path) if meta_path.is_file() else {}
+    return (
+        (0.0, 0.0, -1.0)
+        if str(meta.get("frame", "camera:")).startswith("camera:")
+        else (
+            0.0,
+            0.0,
+            1.0,
+        )
+    )
+
+
 def cmd_report(a) -> None:
     from zf3d.io.experiment import load_experiment, load_yaml
     from zf3d.io.tables import TRACKS2D_COLUMNS, TRACKS3D_COLUMNS, atomic_path, read_table
@@ -498,6 +515,7 @@ def cmd_report(a) -> None:
         calibration_png=qc.read_bytes() if qc.is_file() else None,
         evaluation=json.loads(ev.read_text()) if ev.is_file() else None,
         fps=exp.fps or next((s.fps for s in sources if s.fps), None),
+        up3d=_up3d(out / "tracks3d.meta.yaml"),
     )
     dest = out / "report.html"
     with atomic_path(dest) as tmp:

@@ -363,16 +363,20 @@ def export_paths(out_dir: str | Path, kind: str) -> dict[str, Path]:
     dict
         ``parquet``, ``kinematics_parquet``, ``kinematics_csv``, ``netcdf`` -> path, e.g.
         ``OUT/tracks3d.parquet``, ``OUT/tracks3d.kinematics.parquet``,
-        ``OUT/tracks3d.kinematics.csv``, ``OUT/tracks3d.nc``.
+        ``OUT/tracks3d.kinematics.csv``, ``OUT/tracks3d.nc``; for 3D also ``ply``
+        (``OUT/tracks3d.ply``, :func:`zf3d.view3d.write_ply`).
     """
-    _kind(kind)
+    dims, _, _ = _kind(kind)
     stem = Path(out_dir) / kind
-    return {
+    paths = {
         "parquet": stem.with_name(stem.name + ".parquet"),
         "kinematics_parquet": stem.with_name(stem.name + ".kinematics.parquet"),
         "kinematics_csv": stem.with_name(stem.name + ".kinematics.csv"),
         "netcdf": stem.with_name(stem.name + ".nc"),
     }
+    if "z" in dims:  # 3D: the trajectories as an Open3D line set
+        paths["ply"] = stem.with_name(stem.name + ".ply")
+    return paths
 
 
 def _meta_units(meta: dict) -> dict[str, str]:
@@ -483,6 +487,10 @@ def write_exports(
         if name in ds:
             ds[name].attrs["units"] = units[name]
     write_netcdf(ds, paths["netcdf"])
+    if "ply" in paths:
+        from zf3d.view3d import write_ply
+
+        write_ply(table, paths["ply"])
     log.info(
         "exported %s: %d rows, %d ids -> %s",
         kind,

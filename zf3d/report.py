@@ -153,6 +153,25 @@ def decision_figure(decisions: dict[str, pd.DataFrame]):
     return fig
 
 
+def _views3d(tracks3d: pd.DataFrame, up: tuple[float, float, float]) -> str:
+    """Open3D renders of the 3D trajectories, or why there are none."""
+    import cv2
+
+    from zf3d.view3d import render_views
+
+    try:
+        images = render_views(tracks3d, up=up)
+    except Zf3dError as exc:
+        log.warning("%s", exc)
+        return f'<p class="note">No 3D views: {html.escape(str(exc))}</p>'
+    row = np.hstack(list(images.values()))
+    ok, png = cv2.imencode(".png", cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
+    names = ", ".join(images)
+    return f"<p>3D views (Open3D; {names}; the grey box bounds all positions)</p>" + _img(
+        png.tobytes(), "3D views"
+    )
+
+
 def build_report(
     name: str,
     n_fish: int,
@@ -163,6 +182,7 @@ def build_report(
     calibration_png: bytes | None = None,
     evaluation: dict | None = None,
     fps: float | None = None,
+    up3d: tuple[float, float, float] = (0.0, 0.0, -1.0),
 ) -> str:
     """The HTML text of an experiment's report.
 
@@ -186,6 +206,9 @@ def build_report(
         ``evaluation.json``: kind (``3d`` or a view) to metrics.
     fps : float, optional
         Frame rate, for the motion model's units.
+    up3d : tuple of float
+        The 3D frame's up direction, for the Open3D views (see
+        :func:`zf3d.view3d.render_views`).
 
     Returns
     -------
@@ -275,6 +298,7 @@ def build_report(
     if tracks3d is not None and len(tracks3d):
         png = _png_via(lambda p: trajectory_figure(tracks3d, p, ["x", "y", "z"], "mm"))
         parts.append(_img(png, "3D trajectories, top and side projections"))
+        parts.append(_views3d(tracks3d, up3d))
     for v, t in tracks2d.items():
         if len(t):
             png = _png_via(lambda p, t=t: trajectory_figure(t, p, ["x", "y"], "px"))

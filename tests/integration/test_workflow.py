@@ -71,6 +71,7 @@ def test_stereo_output_contract(stereo_run):
         "tracks2d/front.nc",
         "report.html",
         "logs/report.log",
+        "tracks3d.ply",
     ]:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     t3 = pd.read_csv(out / "tracks3d.csv")
