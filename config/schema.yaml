@@ -94,6 +94,14 @@ properties:
     additionalProperties: false
     properties:
       figure_dpi: {type: integer, minimum: 50, default: 110}
+  overlay:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      enabled: {type: boolean, default: false, description: "Also draw the 2D tracks on each view's video: OUT/overlay/<view>.mp4 and a still <view>.png."}
+      trail: {type: integer, minimum: 0, default: 30, description: "Trail length, frames."}
+      scale: {type: number, exclusiveMinimum: 0, maximum: 4, default: 1.0, description: "Output size / video size."}
   evaluate:
     type: object
     default: {}

@@ -18,6 +18,7 @@ class Target:
 
     exp: Experiment
     out: str
+    overlay: bool = False  # config overlay.enabled: overlay videos of the views
 
     @property
     def has_gt3d(self) -> bool:
@@ -73,6 +74,8 @@ class Target:
                 files.append(f"{o}/evaluation.json")
         elif self.has_gt2d:
             files.append(f"{o}/evaluation.json")
+        if self.overlay:
+            files += [f"{o}/overlay/{v}.mp4" for v in e.views if e.video(v) is not None]
         return files
 
 
@@ -83,12 +86,13 @@ def targets(config: dict) -> dict[str, Target]:
     folder; otherwise each experiment goes to ``<results>/<name>``.
     """
     exps = [load_experiment(p) for p in find_experiments(config["experiments"])]
+    overlay = bool(config.get("overlay", {}).get("enabled", False))
     if config.get("outdir"):
         if len(exps) != 1:
             raise ValueError("outdir is only for a single experiment")
-        return {str(config["outdir"]): Target(exps[0], str(config["outdir"]))}
+        return {str(config["outdir"]): Target(exps[0], str(config["outdir"]), overlay)}
     res = str(config["results"]).rstrip("/")
-    return {f"{res}/{e.name}": Target(e, f"{res}/{e.name}") for e in exps}
+    return {f"{res}/{e.name}": Target(e, f"{res}/{e.name}", overlay) for e in exps}
 
 
 def out_regex(tgts: dict[str, Target]) -> str:

@@ -47,3 +47,16 @@ def test_targets_list_the_output_contract(tmp_path):
 def test_json_arg_is_stable():
     assert json_arg({"b": 1, "a": [1, 2]}) == '{"a":[1,2],"b":1}'
     assert json.loads(json_arg({"x": 1.5})) == {"x": 1.5}
+
+
+def test_overlay_videos_are_opt_in(tmp_path):
+    root = tmp_path / "exps" / "a"
+    root.mkdir(parents=True)
+    (root / "experiment.yaml").write_text("fish: 2\nviews: [top]\n")
+    (root / "videos").mkdir()
+    (root / "videos" / "top.mp4").write_bytes(b"")
+    cfg = {"experiments": str(tmp_path / "exps"), "results": str(tmp_path / "res")}
+    (t,) = targets(cfg).values()
+    assert not any("/overlay/" in f for f in t.files())
+    (t,) = targets({**cfg, "overlay": {"enabled": True}}).values()
+    assert f"{t.out}/overlay/top.mp4" in t.files()
