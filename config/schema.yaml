@@ -88,6 +88,12 @@ properties:
           accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: "White-noise acceleration, mm/s^2."}
           robust: {enum: [huber, cauchy, none], default: huber}
           robust_k: {type: number, exclusiveMinimum: 0, default: 1.345}
+  planar:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      z_mm: {type: number, default: 0.0, description: "Monocular experiments with a world frame: height of the swimming plane (world z), mm; 0 = the plane of the board or references."}
   export:
     type: object
     default: {}

@@ -361,11 +361,9 @@ def cmd_export(a) -> None:
     sources = [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)]
     fps = _fps(exp, sources)
     n_frames = max((s.n_frames for s in sources), default=0)
-    kinds = (["tracks3d"] if exp.stereo else []) + [
-        f"tracks2d/{v}"
-        for v in exp.views
-        if exp.video(v) is not None  # linked in 2D
-    ]
+    from zf3d.workflow import Target
+
+    kinds = Target(exp, str(out)).export_kinds()
     if not n_frames:  # detections only: the recording spans the frames of the detections
         n_frames = 1 + max(
             int(read_table(exp.detections(v), ["frame"])["frame"].max()) for v in exp.views
@@ -376,7 +374,9 @@ def cmd_export(a) -> None:
 
     # Analysis-ready exports (Parquet, kinematics, movement netCDF) of each track table.
     for kind in kinds if what == "all" else [k for k in kinds if k == what]:
-        cols = TRACKS3D_COLUMNS if kind == "tracks3d" else TRACKS2D_COLUMNS
+        cols = {"tracks3d": TRACKS3D_COLUMNS, "tracksplane": ["frame", "id", "x", "y"]}.get(
+            kind, TRACKS2D_COLUMNS
+        )
         tracks = read_table(out / f"{kind}.csv", cols)
         meta_path = out / f"{kind}.meta.yaml"
         meta = load_yaml(meta_path) if meta_path.is_file() else {"views": [kind.split("/")[-1]]}
@@ -466,6 +466,49 @@ def cmd_import_3dzef(a) -> None:
 
     out = import_sequence(a.sequence, a.out_experiment, n_water=a.n_water)
     log.info("experiment written to %s; run: zf3d run %s --out RESULTS", out, out)
+
+
+def cmd_planar(a) -> None:
+    from zf3d import planar
+    from zf3d.io.calibration import read_calibration
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import atomic_path, read_table, write_table
+
+    exp = load_experiment(a.experiment)
+    if exp.stereo:
+        raise Zf3dError(
+            f"{exp.root / 'experiment.yaml'}: planar is for one view, this experiment has "
+            f"{exp.views}; its 3D tracks come from zf3d fuse3d"
+        )
+    p = planar.params_with_defaults(_params(a.params))
+    out = Path(a.out)
+    view = exp.views[0]
+    group = read_calibration(out / "calibration.yaml").subset([view])
+    tracks = read_table(out / "tracks2d" / f"{view}.csv", ["frame", "id", "x", "y"])
+    plane = planar.tracks_on_plane(tracks, group[view], group.world, p["z_mm"])
+    write_table(plane, out / "tracksplane.csv")
+    meta = {
+        "file": "tracksplane.csv",
+        "frame": group.world,
+        "frame_description": f"world frame {group.world} of experiment.yaml; positions on "
+        f"its plane z = {p['z_mm']:g} mm",
+        "units": {"x,y": "mm"},
+        "z_mm": p["z_mm"],
+        "views": [view],
+        "calibration": str(out / "calibration.yaml"),
+    }
+    with atomic_path(out / "tracksplane.meta.yaml") as tmp:
+        tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
+    ok = plane["x"].notna()
+    log.info(
+        "tracksplane: %d rows, x %.1f..%.1f mm, y %.1f..%.1f mm on z = %g mm",
+        len(plane),
+        plane.loc[ok, "x"].min(),
+        plane.loc[ok, "x"].max(),
+        plane.loc[ok, "y"].min(),
+        plane.loc[ok, "y"].max(),
+        p["z_mm"],
+    )
 
 
 def _up3d(meta_path: Path) -> tuple[float, float, float]:
@@ -686,6 +729,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="known number of objects: in frames where GT has fewer, as many unmatched "
         "predictions are not scored (objects the truth leaves out, e.g. during crossings)",
     )
+
+    p = stage(
+        "planar",
+        cmd_planar,
+        "monocular: map the 2D tracks onto the tank plane of the world frame -> "
+        "OUT/tracksplane.csv (mm)",
+    )
+    p.add_argument("--params", help="the planar config section (z_mm), as JSON or a YAML file")
 
     stage(
         "report",

@@ -341,10 +341,14 @@ def _kind(kind: str) -> tuple[list[str], str, str | None]:
     """Position columns, unit and view of an export kind (``tracks3d``, ``tracks2d/<view>``)."""
     if kind == "tracks3d":
         return ["x", "y", "z"], "mm", None
+    if kind == "tracksplane":  # monocular tracks on the tank plane (zf3d.planar)
+        return ["x", "y"], "mm", None
     head, _, view = kind.partition("/")
     if head == "tracks2d" and view and "/" not in view:
         return ["x", "y"], "px", view
-    raise ValueError(f"export kind {kind!r}: expected 'tracks3d' or 'tracks2d/<view>'")
+    raise ValueError(
+        f"export kind {kind!r}: expected 'tracks3d', 'tracksplane' or 'tracks2d/<view>'"
+    )
 
 
 def export_paths(out_dir: str | Path, kind: str) -> dict[str, Path]:

@@ -33,6 +33,11 @@ class Target:
         """Calibrate when there are board images for every view, or a calibration given."""
         return self.exp.has_calibration_images or (self.exp.root / "calibration.yaml").is_file()
 
+    @property
+    def planar(self) -> bool:
+        """Monocular with a calibrated tank frame: tracks also in mm on the tank plane."""
+        return not self.exp.stereo and self.calibrate and bool(self.exp.config.get("world"))
+
     def final_tracks(self) -> list[str]:
         """The tracks the export and evaluation read: 3D for stereo, else 2D per view."""
         if self.exp.stereo:
@@ -46,7 +51,8 @@ class Target:
         3D), so only views with a video get 2D exports.
         """
         views = [f"tracks2d/{v}" for v in self.exp.views if self.exp.video(v) is not None]
-        return (["tracks3d"] if self.exp.stereo else []) + views
+        plane = ["tracksplane"] if self.planar else []
+        return (["tracks3d"] if self.exp.stereo else []) + plane + views
 
     def report_inputs(self) -> list[str]:
         """What the report reads: tracks, summary, calibration, evaluation (when made)."""
@@ -74,6 +80,8 @@ class Target:
                 files.append(f"{o}/evaluation.json")
         elif self.has_gt2d:
             files.append(f"{o}/evaluation.json")
+        if self.planar:
+            files += [f"{o}/tracksplane.csv", f"{o}/tracksplane.meta.yaml"]
         if self.overlay:
             files += [f"{o}/overlay/{v}.mp4" for v in e.views if e.video(v) is not None]
         return files

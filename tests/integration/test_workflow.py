@@ -153,3 +153,48 @@ def test_snakemake_lint_is_clean(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "Lints for" not in proc.stdout + proc.stderr
+
+
+def test_mono_workflow_with_a_tank_frame_gives_mm_on_the_plane(tmp_path):
+    import numpy as np
+    import yaml
+
+    from zf3d.synth import TANK_MM, load_tank_pose, load_truth
+
+    exp = make_experiment(
+        tmp_path / "plane", fish=3, frames=80, mono=True, seed=4, image_size=(480, 384), n_boards=6
+    )
+    cams, gt3 = load_truth(exp)
+    R, t = load_tank_pose(exp)  # tank -> world (top camera); tank z is depth, 0 = surface
+    tx, ty, tz = TANK_MM
+    corners = np.array([[x, y, z] for z in (0.0, tz) for x in (0.0, tx) for y in (0.0, ty)])
+    pixels = cams["top"].project(corners @ R.T + t)
+    cfg = yaml.safe_load((exp / "experiment.yaml").read_text())
+    cfg["world"] = {
+        "references": {"top": {"pixels": pixels.tolist(), "points_mm": corners.tolist()}}
+    }
+    (exp / "experiment.yaml").write_text(yaml.safe_dump(cfg))
+    # fish in the tank frame; the swimming plane at their median depth
+    tank = (gt3[["x", "y", "z"]].to_numpy() - t) @ R
+    z0 = float(np.median(tank[:, 2]))
+    (tmp_path / "planar.yaml").write_text(f"planar:\n  z_mm: {z0}\n")
+    _snakemake(tmp_path, exp, tmp_path / "results", "--configfile", str(tmp_path / "planar.yaml"))
+    out = tmp_path / "results" / "plane"
+    for f in ["tracksplane.csv", "tracksplane.meta.yaml", "tracksplane.parquet", "tracksplane.nc"]:
+        assert (out / f).is_file(), f
+    plane = pd.read_csv(out / "tracksplane.csv")
+    meta = yaml.safe_load((out / "tracksplane.meta.yaml").read_text())
+    assert meta["frame"] == "tank" and meta["units"] == {"x,y": "mm"}
+    # each truth point against the nearest tracked point of its frame
+    truth = gt3.assign(tx=tank[:, 0], ty=tank[:, 1], dz=np.abs(tank[:, 2] - z0))
+    err, bound = [], []
+    for f, g in truth.groupby("frame"):
+        p = plane[plane.frame == f][["x", "y"]].to_numpy()
+        d = np.linalg.norm(p[None] - g[["tx", "ty"]].to_numpy()[:, None], axis=-1).min(axis=1)
+        err += list(d)
+        # off the plane by dz, a fish seen r mm off the optical axis lands r dz / D off
+        off_axis = np.hypot(g["tx"] - tx / 2, g["ty"] - ty / 2)
+        bound += list(off_axis * g["dz"] / 580.0 + 3.0)
+    err, bound = np.array(err), np.array(bound)
+    assert np.median(err) < 5.0, np.median(err)
+    assert (err <= bound).mean() > 0.9, (err, bound)

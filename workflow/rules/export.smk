@@ -66,3 +66,21 @@ rule evaluate:
     shell:
         "zf3d evaluate-experiment {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} "
         "--log {log:q}"
+
+
+rule export_tracksplane:
+    input:
+        "{out}/tracksplane.csv",
+        "{out}/tracksplane.meta.yaml",
+    output:
+        wf.export_outputs("tracksplane"),
+    params:
+        exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        cfg=wf.json_arg(config["export"]),
+    log:
+        "{out}/logs/export_tracksplane.log",
+    conda:
+        "../envs/zf3d.yaml"
+    shell:
+        "zf3d export {params.exp:q} --out {wildcards.out:q} --what tracksplane "
+        "--params {params.cfg:q} --log {log:q}"

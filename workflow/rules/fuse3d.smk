@@ -14,3 +14,21 @@ rule fuse3d:
         "../envs/zf3d.yaml"
     shell:
         "zf3d fuse3d {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"
+
+
+rule planar:
+    input:
+        tracks=lambda w: [f"{w.out}/tracks2d/{v}.csv" for v in TARGETS[w.out].exp.views],
+        calibration="{out}/calibration.yaml",
+    output:
+        "{out}/tracksplane.csv",
+        "{out}/tracksplane.meta.yaml",
+    params:
+        exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        cfg=wf.json_arg(config["planar"]),
+    log:
+        "{out}/logs/planar.log",
+    conda:
+        "../envs/zf3d.yaml"
+    shell:
+        "zf3d planar {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"
