@@ -34,6 +34,7 @@ DEFAULTS = {
     "gate_mm": 5.0,
     "link_gate_px": 30.0,
     "continuity_bonus_px": 0.0,
+    "isolated_continuity": 5.0,
     "reproj_gate_px": 12.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
@@ -359,6 +360,19 @@ def link3d(
                 np.isfinite(g2) & (g2 <= p["innovation_gate"]) & ((hyp_cand >= 0).sum(1) >= 2)[None]
             )
             cost = np.where(ok, g2, _BIG)
+            if p["isolated_continuity"] > 0 and fi > 0:
+                # A candidate alone in its blob now and at the track's last frame keeps its
+                # 2D identity reliably (2D swaps happen in merges): favour hypotheses that
+                # continue it, per view.
+                for v, vw in enumerate(views):
+                    if not vw.linked:
+                        continue
+                    hc = hyp_cand[:, v]
+                    lc = last_cand[active, v]
+                    iso_now = (hc >= 0) & ~vw.merged[fi, np.maximum(hc, 0)]
+                    iso_then = (lc >= 0) & ~vw.merged[fi - 1, np.maximum(lc, 0)]
+                    cont = (hc[None, :] == lc[:, None]) & iso_now[None, :] & iso_then[:, None]
+                    cost = np.where(ok & cont, cost - p["isolated_continuity"], cost)
             r, c = linear_sum_assignment(cost)
             keep = cost[r, c] < _BIG
             order = np.argsort(cost[r[keep], c[keep]])
