@@ -11,8 +11,11 @@ keep separate particle-filter estimates). Identities live in 3D:
    projected into every view, and tracks are assigned to each view's candidates by
    ``scipy.optimize.linear_sum_assignment`` on the pixel distance (the best of all ``m!``
    identity hypotheses), with a bonus for the candidate that continues the track's 2D
-   identity. A track's candidates are then triangulated by :func:`weighted_points`.
-   A pairing that does not reproject consistently is rejected and the track coasts.
+   identity. Hypotheses that continue a 2D identity where the fish is alone in its blob
+   (now and at the track's last frame) get ``isolated_continuity`` off their cost: 2D
+   identities only swap in merges. A track's candidates are then triangulated by
+   :func:`weighted_points`. A pairing that does not reproject consistently is rejected and
+   the track coasts.
 3. :func:`fuse` smooths every track with :func:`zf3d.smooth.smooth_track`.
 """
 
