@@ -71,6 +71,7 @@ properties:
       gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "Largest ray-to-ray distance of a cross-view pair (3D hypotheses and new tracks), mm."}
       link_gate_px: {type: number, exclusiveMinimum: 0, default: 30.0, description: "Largest distance between a track's projected prediction and a candidate, px."}
       isolated_continuity: {type: number, minimum: 0, default: 5.0, description: "Cost reduction (chi-square units of the innovation) per view for the 3D hypothesis that continues a track's 2D identity where the candidate is alone in its blob now and at the track's last frame (2D swaps happen in merges). Demo, 3 tracker seeds: 3D IDF1 0.774 -> 0.828 on average; 3 to 20 gave the same."}
+      relink: {type: boolean, default: true, description: "Offline, re-decide 3D identities across interactions with the motion before and after (zf3d.fuse3d.relink). Demo, 3 tracker seeds: 3D IDF1 0.828 -> 0.854."}
       continuity_bonus_px: {type: number, minimum: 0, default: 0.0, description: "Cost reduction for the candidate that continues a track's 2D identity, px (0: measured better on the demo over three tracker seeds, README)."}
       reproj_gate_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "Largest reprojection error of a pairing that starts a track, px."}
       innovation_gate: {type: number, exclusiveMinimum: 0, default: 25.0, description: Largest squared Mahalanobis distance between a measurement and the track's prediction.}

@@ -16,7 +16,9 @@ keep separate particle-filter estimates). Identities live in 3D:
    identities only swap in merges. A track's candidates are then triangulated by
    :func:`weighted_points`. A pairing that does not reproject consistently is rejected and
    the track coasts.
-3. :func:`fuse` smooths every track with :func:`zf3d.smooth.smooth_track`.
+3. :func:`relink` re-decides identities across interactions offline (the 3D analogue of
+   :func:`zf3d.stitch.stitch`), then :func:`fuse` smooths every track with
+   :func:`zf3d.smooth.smooth_track`.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ DEFAULTS = {
     "link_gate_px": 30.0,
     "continuity_bonus_px": 0.0,
     "isolated_continuity": 5.0,
+    "relink": True,
     "reproj_gate_px": 12.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
@@ -472,6 +475,51 @@ def covariances(table: pd.DataFrame) -> np.ndarray:
     return cov
 
 
+def relink(linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """Re-decide 3D identities across interactions, offline, with the motion on both sides.
+
+    The 3D analogue of :func:`zf3d.stitch.stitch`: a 3D track's *tracklets* are its runs of
+    frames where the fish is alone in its blob in at least one view (its 2D identity there
+    is reliable); tracklet ends are re-linked to tracklet starts by the forward and
+    backward constant-velocity costs of :func:`zf3d.stitch.link_costs` in 3D (mm), and the
+    measurements inside the interactions follow their chains' interpolation.
+
+    Parameters
+    ----------
+    linked : DataFrame
+        Output of :func:`link3d` (``frame, id, x, y, z, ..., id_<view>``).
+    tracks : dict of str to DataFrame
+        The 2D tracks per view (``frame, id, n_in_blob``).
+
+    Returns
+    -------
+    DataFrame
+        ``linked`` with ids changed where the motion favours another continuation (rows
+        inside interactions that no chain takes are dropped).
+    """
+    from zf3d.stitch import stitch
+
+    alone = np.zeros(len(linked), bool)
+    for v, t in tracks.items():
+        col = f"id_{v}"
+        if col not in linked or "n_in_blob" not in t or not (t["id"] >= 0).all():
+            continue  # unlinked candidates (external detections) carry no 2D identity
+        iso = t.loc[t["n_in_blob"] == 1, ["frame", "id"]].assign(_iso=True)
+        m = linked[["frame", col]].merge(
+            iso.rename(columns={"id": col}), on=["frame", col], how="left"
+        )
+        alone |= m["_iso"].fillna(False).to_numpy(bool)
+    if not alone.any():
+        return linked
+    # (the top view's body length as an appearance term was tried: 3D IDF1 over the demo's
+    # three tracker seeds 0.854 -> 0.830, so the link costs are motion only)
+    df = linked.assign(n_in_blob=np.where(alone, 1, 2), coasting=False)
+    out = stitch(df, None, dims=("x", "y", "z"), complete=False)
+    changed = int((out.groupby("id").size() != df.groupby("id").size()).sum())
+    log.info("relink: 3D tracks re-linked across interactions (%d ids changed rows)", changed)
+    return out.drop(columns=["n_in_blob", "coasting"])
+
+
 def fuse(
     group: CameraGroup,
     tracks: dict[str, pd.DataFrame],
@@ -511,6 +559,8 @@ def fuse(
     if missing:
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
     linked = link3d(group, tracks, n_fish, fps, p)
+    if p["relink"]:
+        linked = relink(linked, tracks)
     out = []
     sm = p["smoother"]
     # One smoothing run per segment: a track lost for longer than max_gap_frames is not

@@ -48,6 +48,7 @@ VELOCITY_FRAMES = 4  # frames at a tracklet end used for its velocity
 SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
 GATE_MARGIN_PX = 10.0  # slack of the speed gate, px
 CONTINUITY_PX = 3.0  # gap rows: bonus (as a distance) for keeping the previous frame's row
+DIMS = ("x", "y")  # position columns (2D tracks; 3D tracks use x, y, z)
 
 
 def params_with_defaults(params: dict | None) -> dict:
@@ -103,36 +104,28 @@ def tracklet_labels(df: pd.DataFrame) -> np.ndarray:
     return out
 
 
-def _tracklet_table(df: pd.DataFrame, lab: np.ndarray) -> pd.DataFrame:
-    """One row per tracklet: id, first and last frame, end positions and velocities."""
+def _tracklet_table(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> pd.DataFrame:
+    """One row per tracklet: id, first and last frame, end positions (``x0, x1, ...``) and
+    velocities (``vx0, vx1, ...``) per position column, median body length."""
     d = df.assign(seg=lab)[lab >= 0].sort_values(["seg", "frame"])
     g = d.groupby("seg", sort=True)
     first, last = g.head(VELOCITY_FRAMES), g.tail(VELOCITY_FRAMES)
-    tab = pd.DataFrame(
-        {
-            "id": g["id"].first(),
-            "t0": g["frame"].first(),
-            "t1": g["frame"].last(),
-            "x0": g["x"].first(),
-            "y0": g["y"].first(),
-            "x1": g["x"].last(),
-            "y1": g["y"].last(),
-            "major": g["major"].median(),
-            "n": g.size(),
-        }
-    )
+    tab = pd.DataFrame({"id": g["id"].first(), "t0": g["frame"].first(), "t1": g["frame"].last()})
+    for c in dims:
+        tab[c + "0"], tab[c + "1"] = g[c].first(), g[c].last()
+    tab["major"] = g["major"].median() if "major" in d else np.nan
+    tab["n"] = g.size()
     for name, part in (("0", first), ("1", last)):
         pg = part.groupby("seg")
         span = (pg["frame"].last() - pg["frame"].first()).to_numpy(float)
-        dx = (pg["x"].last() - pg["x"].first()).to_numpy(float)
-        dy = (pg["y"].last() - pg["y"].first()).to_numpy(float)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            tab["vx" + name] = np.where(span > 0, dx / span, 0.0)
-            tab["vy" + name] = np.where(span > 0, dy / span, 0.0)
+        for c in dims:
+            dc = (pg[c].last() - pg[c].first()).to_numpy(float)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                tab["v" + c + name] = np.where(span > 0, dc / span, 0.0)
     return tab
 
 
-def motion_statistics(df: pd.DataFrame, lab: np.ndarray) -> dict:
+def motion_statistics(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> dict:
     """Motion spread of the confident runs, for the link costs.
 
     Returns
@@ -144,14 +137,17 @@ def motion_statistics(df: pd.DataFrame, lab: np.ndarray) -> dict:
     """
     d = df.assign(seg=lab)[lab >= 0].sort_values(["seg", "frame"])
     seg = d["seg"].to_numpy()
-    p = d[["x", "y"]].to_numpy(float)
+    p = d[list(dims)].to_numpy(float)
     same1 = seg[1:] == seg[:-1]
     step = np.linalg.norm(np.diff(p, axis=0), axis=1)[same1]
     same2 = same1[1:] & same1[:-1]
     acc = (p[2:] - 2.0 * p[1:-1] + p[:-2])[same2].ravel()
-    major = d["major"].to_numpy(float)
-    dev = major - d.groupby("seg")["major"].transform("median").to_numpy(float)
-    dev = dev[np.isfinite(dev)]
+    if "major" in d:
+        major = d["major"].to_numpy(float)
+        dev = major - d.groupby("seg")["major"].transform("median").to_numpy(float)
+        dev = dev[np.isfinite(dev)]
+    else:
+        dev = np.zeros(0)
 
     def mad(v: np.ndarray, floor: float) -> float:
         return max(1.4826 * float(np.median(np.abs(v))), floor) if v.size else floor
@@ -165,7 +161,12 @@ def motion_statistics(df: pd.DataFrame, lab: np.ndarray) -> dict:
 
 
 def link_costs(
-    ends: pd.DataFrame, starts: pd.DataFrame, stats: dict, max_gap: int, pf_bonus: float
+    ends: pd.DataFrame,
+    starts: pd.DataFrame,
+    stats: dict,
+    max_gap: int,
+    pf_bonus: float,
+    dims=DIMS,
 ) -> coo_matrix:
     """Sparse costs of linking tracklet ends (rows) to tracklet starts (columns).
 
@@ -189,10 +190,10 @@ def link_costs(
     te = ends["t1"].to_numpy(float)[:, None]
     ts = starts["t0"].to_numpy(float)[None, :]
     g = ts - te
-    pe = ends[["x1", "y1"]].to_numpy(float)[:, None, :]
-    ve = ends[["vx1", "vy1"]].to_numpy(float)[:, None, :]
-    ps = starts[["x0", "y0"]].to_numpy(float)[None, :, :]
-    vs = starts[["vx0", "vy0"]].to_numpy(float)[None, :, :]
+    pe = ends[[c + "1" for c in dims]].to_numpy(float)[:, None, :]
+    ve = ends[["v" + c + "1" for c in dims]].to_numpy(float)[:, None, :]
+    ps = starts[[c + "0" for c in dims]].to_numpy(float)[None, :, :]
+    vs = starts[["v" + c + "0" for c in dims]].to_numpy(float)[None, :, :]
     # the filter's own link: the same id's next tracklet (tracklets are numbered by id, frame)
     same = (ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]) & (
         ends.index.to_numpy()[:, None] + 1 == starts.index.to_numpy()[None, :]
@@ -209,11 +210,12 @@ def link_costs(
     var_s = SIGMA_P_PX**2 + (sv_s * gg[..., 0]) ** 2 + sa**2 * gg[..., 0] ** 3 / 3.0
     r_f = ps - (pe + ve * gg)
     r_b = pe - (ps - vs * gg)
+    half_d = 0.5 * len(dims)  # Gaussian normalisation: (d / 2) log(variance)
     cost = (
         0.5 * (r_f**2).sum(-1) / var_e
-        + np.log(var_e)
+        + half_d * np.log(var_e)
         + 0.5 * (r_b**2).sum(-1) / var_s
-        + np.log(var_s)
+        + half_d * np.log(var_s)
     )
     dm = ends["major"].to_numpy(float)[:, None] - starts["major"].to_numpy(float)[None, :]
     cost += np.where(np.isfinite(dm), 0.25 * (dm / stats["sigma_major"]) ** 2, 0.0)
@@ -238,7 +240,9 @@ def _hermite(p0, v0, p1, v1, t0, t1, t):
     return h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
 
 
-def stitch(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
+def stitch(
+    df: pd.DataFrame, params: dict | None = None, dims=DIMS, complete: bool = True
+) -> pd.DataFrame:
     """Re-decide identities across merges of a 2D track table.
 
     Parameters
@@ -249,6 +253,14 @@ def stitch(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
     params : dict, optional
         ``enabled`` (bool), ``max_gap_frames`` (int, frames), ``pf_bonus`` (nats); see
         :data:`DEFAULTS`.
+
+    dims : sequence of str
+        Position columns: ``("x", "y")`` (px) for 2D tracks, ``("x", "y", "z")`` (mm) for
+        3D ones.
+    complete : bool
+        The table has one row per fish and frame (2D tracks): a frame breaking that is an
+        error. With False (3D tracks, which coast), gap rows go to the chains by distance
+        alone and rows no chain can take are dropped.
 
     Returns
     -------
@@ -263,14 +275,14 @@ def stitch(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
     lab = tracklet_labels(df)
     if lab.max(initial=-1) < 0:
         return df
-    tab = _tracklet_table(df, lab)
-    stats = motion_statistics(df, lab)
+    tab = _tracklet_table(df, lab, dims)
+    stats = motion_statistics(df, lab, dims)
     first_of_id = tab.groupby("id")["t0"].transform("min") == tab["t0"]
     last_of_id = tab.groupby("id")["t1"].transform("max") == tab["t1"]
     ends, starts = tab[~last_of_id], tab[~first_of_id]
     nxt = pd.Series(-1, index=tab.index)
     if len(ends):
-        cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), float(p["pf_bonus"]))
+        cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), float(p["pf_bonus"]), dims)
         r, c = min_weight_full_bipartite_matching(cost.tocsr())
         nxt.loc[ends.index[r]] = starts.index[c]
         changed = int((ends["id"].to_numpy()[r] != starts["id"].to_numpy()[c]).sum())
@@ -297,8 +309,10 @@ def stitch(df: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
     new_id = np.full(len(df), -1, dtype=np.int64)
     inside = lab >= 0
     new_id[inside] = chain_of.to_numpy()[np.searchsorted(tab.index.to_numpy(), lab[inside])]
-    new_id = _fill_gaps(df, lab, tab, chains, new_id)
-    out = df.assign(id=new_id)
+    new_id = _fill_gaps(df, lab, tab, chains, new_id, dims, complete)
+    out = df.assign(id=new_id)[new_id >= 0]
+    if len(out) < len(df):
+        log.info("stitch: %d gap rows no chain could take were dropped", len(df) - len(out))
     return out.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
 
 
@@ -368,14 +382,19 @@ def _fill_gaps(
     tab: pd.DataFrame,
     chains: dict[int, list[int]],
     new_id: np.ndarray,
+    dims=DIMS,
+    complete: bool = True,
 ) -> np.ndarray:
     """Give the rows outside tracklets to the chains outside tracklets, frame by frame.
 
     Where a chain's link is the filter's own (same id on both sides of the gap), and before
     its first or after its last tracklet, the chain keeps the filter's rows of that id. The
     rows left over go to the chains whose link was changed, by a Hungarian assignment on the
-    distance to each chain's Hermite interpolation across its gap.
+    distance to each chain's Hermite interpolation across its gap. With ``complete``
+    False, a chain whose row is missing in a frame goes without, and rows left over after
+    the assignment keep id -1 (dropped by the caller).
     """
+    dims = list(dims)
     frames = df["frame"].to_numpy()
     f0, f1 = int(frames.min()), int(frames.max())
     n_t = f1 - f0 + 1
@@ -384,7 +403,7 @@ def _fill_gaps(
     expected = {}  # chain -> (n_t, 2) interpolated position where claim == -1
     for cid in ids:
         c = np.full(n_t, cid, dtype=np.int64)
-        e = np.full((n_t, 2), np.nan)
+        e = np.full((n_t, len(dims)), np.nan)
         seq = chains.get(cid, [])
         if seq:
             rows = tab.loc[seq]
@@ -400,10 +419,10 @@ def _fill_gaps(
                     continue
                 c[gap] = -1
                 e[gap] = _hermite(
-                    tab.loc[a, ["x1", "y1"]].to_numpy(float),
-                    tab.loc[a, ["vx1", "vy1"]].to_numpy(float),
-                    tab.loc[b, ["x0", "y0"]].to_numpy(float),
-                    tab.loc[b, ["vx0", "vy0"]].to_numpy(float),
+                    tab.loc[a, [c + "1" for c in dims]].to_numpy(float),
+                    tab.loc[a, ["v" + c + "1" for c in dims]].to_numpy(float),
+                    tab.loc[b, [c + "0" for c in dims]].to_numpy(float),
+                    tab.loc[b, ["v" + c + "0" for c in dims]].to_numpy(float),
                     ta,
                     tb,
                     np.arange(ta + 1, tb),
@@ -414,7 +433,7 @@ def _fill_gaps(
     free = np.flatnonzero(lab < 0)
     if not free.size:
         return new_id
-    xy = df[["x", "y"]].to_numpy(float)
+    xy = df[dims].to_numpy(float)
     pf_id = df["id"].to_numpy()
     prev_row_id: dict[int, int] = {}
     for f, idx in pd.Series(free).groupby(frames[free]):
@@ -427,6 +446,8 @@ def _fill_gaps(
         for cid, src in keep:
             r = row_of.get(int(src))
             if r is None or r in used:
+                if not complete:
+                    continue  # the fish has no measurement in this frame
                 raise Zf3dError(
                     f"stitch: frame {f}: no free row of id {src} for chain {cid} (the table "
                     "must have one row per fish and frame)"
@@ -434,12 +455,12 @@ def _fill_gaps(
             new_id[r] = cid
             used.add(r)
         left = np.array([r for r in rows if r not in used], dtype=np.int64)
-        if left.size != len(interp):
+        if complete and left.size != len(interp):
             raise Zf3dError(
                 f"stitch: frame {f} has {left.size} rows for {len(interp)} relinked chains "
                 "(the table must have one row per fish and frame)"
             )
-        if not interp:
+        if not interp or not left.size:
             continue
         ex = np.stack([expected[cid][k] for cid in interp])
         cost = np.linalg.norm(xy[left][None, :, :] - ex[:, None, :], axis=-1)

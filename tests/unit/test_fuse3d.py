@@ -77,3 +77,33 @@ def test_a_view_losing_a_fish_leaves_a_gap_the_smoother_bridges(stereo_group):
     assert res.groupby("frame")["id"].nunique().min() == 4
     m = evaluate(res, gt, threshold=5.0)
     assert m["num_switches"] == 0 and m["mota"] > 0.99
+
+
+def test_relink_undoes_a_3d_swap_across_an_interaction():
+    from zf3d.fuse3d import relink
+
+    t = np.arange(41, dtype=float)
+    a = np.stack([10 + 2.0 * t, 0.5 * t, 600 + 0.2 * t], axis=1)  # mm
+    b = np.stack([90 - 2.0 * t, 0.5 * t + 0.1 * (t - 20), 601 - 0.2 * t], axis=1)
+    merge = (t >= 16) & (t <= 24)  # both fish in one blob in both views
+    rows, rows2d = [], []
+    for f in range(t.size):
+        for i, p in enumerate((a[f], b[f])):
+            k = 1 - i if f > 24 else i  # the online linker swapped the 3D ids
+            rows.append((f, k, *p, 2, 0.5, i, i))
+            for v in ("top", "front"):
+                rows2d.append((v, f, i, 2 if merge[f] else 1))
+    linked = pd.DataFrame(
+        rows, columns=["frame", "id", "x", "y", "z", "n_views", "reproj_px", "id_top", "id_front"]
+    )
+    t2 = pd.DataFrame(rows2d, columns=["view", "frame", "id", "n_in_blob"])
+    tracks = {v: g.drop(columns="view") for v, g in t2.groupby("view")}
+    out = relink(linked, tracks)
+    assert len(out) == len(linked)
+    late, early = out[out.frame == 35], out[out.frame == 5]
+    id_a_late = int(late.iloc[np.argmin(np.abs(late.x - a[35, 0]))]["id"])
+    id_a_early = int(early.iloc[np.argmin(np.abs(early.x - a[5, 0]))]["id"])
+    assert id_a_late == id_a_early  # the swap is undone
+    # without isolated rows (external detections: no 2D identity) nothing changes
+    unlinked = {v: g.assign(id=-1) for v, g in tracks.items()}
+    pd.testing.assert_frame_equal(relink(linked, unlinked), linked)
