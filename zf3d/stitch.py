@@ -187,29 +187,51 @@ def link_costs(
     scipy.sparse.coo_matrix, shape (len(ends), len(starts))
         Positive costs; absent entries are infeasible links.
     """
-    te = ends["t1"].to_numpy(float)[:, None]
-    ts = starts["t0"].to_numpy(float)[None, :]
-    g = ts - te
-    pe = ends[[c + "1" for c in dims]].to_numpy(float)[:, None, :]
-    ve = ends[["v" + c + "1" for c in dims]].to_numpy(float)[:, None, :]
-    ps = starts[[c + "0" for c in dims]].to_numpy(float)[None, :, :]
-    vs = starts[["v" + c + "0" for c in dims]].to_numpy(float)[None, :, :]
+    # Candidate pairs only: starts within (t_e, t_e + max_gap] of each end (sorted search),
+    # plus the filter's own links, so memory grows with the pairs, not (ends x starts).
+    te_all = ends["t1"].to_numpy(np.int64)
+    ts_all = starts["t0"].to_numpy(np.int64)
+    order = np.argsort(ts_all, kind="stable")
+    lo = np.searchsorted(ts_all[order], te_all, side="right")
+    hi = np.searchsorted(ts_all[order], te_all + int(max_gap), side="right")
+    counts = hi - lo
+    rows = np.repeat(np.arange(len(ends)), counts)
+    offs = np.arange(rows.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    cols = order[np.repeat(lo, counts) + offs]
     # the filter's own link: the same id's next tracklet (tracklets are numbered by id, frame)
-    same = (ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]) & (
-        ends.index.to_numpy()[:, None] + 1 == starts.index.to_numpy()[None, :]
-    )
+    pos_s = {int(k): c for c, k in enumerate(starts.index.to_numpy())}
+    own_r, own_c = [], []
+    for r, (k, fid) in enumerate(zip(ends.index.to_numpy(), ends["id"].to_numpy(), strict=True)):
+        c = pos_s.get(int(k) + 1)
+        if c is not None and starts["id"].iat[c] == fid:
+            own_r.append(r)
+            own_c.append(c)
+    pairs = np.unique(
+        np.concatenate([rows * len(starts) + cols, np.asarray(own_r, np.int64) * len(starts)
+                        + np.asarray(own_c, np.int64)])
+    )  # fmt: skip
+    rows, cols = pairs // max(len(starts), 1), pairs % max(len(starts), 1)
+    same = np.zeros(rows.size, bool)
+    if own_r:
+        own = np.asarray(own_r, np.int64) * len(starts) + np.asarray(own_c, np.int64)
+        same = np.isin(pairs, own)
+    g = (ts_all[cols] - te_all[rows]).astype(float)
+    pe = ends[[c + "1" for c in dims]].to_numpy(float)[rows]
+    ve = ends[["v" + c + "1" for c in dims]].to_numpy(float)[rows]
+    ps = starts[[c + "0" for c in dims]].to_numpy(float)[cols]
+    vs = starts[["v" + c + "0" for c in dims]].to_numpy(float)[cols]
     dist = np.linalg.norm(ps - pe, axis=-1)
     feasible = (g >= 1) & (g <= max_gap) & (dist <= stats["max_step"] * 1.5 * g + GATE_MARGIN_PX)
     feasible |= same  # the filter's own link is always a candidate
-    gg = np.maximum(g, 1.0)[..., None]
+    gg = np.maximum(g, 1.0)
     sa = stats["sigma_a"]
     # velocity uncertainty: a one-frame tracklet has no velocity, only the typical speed
-    sv_e = np.where(ends["n"].to_numpy() >= 2, sa, stats["speed"])[:, None]
-    sv_s = np.where(starts["n"].to_numpy() >= 2, sa, stats["speed"])[None, :]
-    var_e = SIGMA_P_PX**2 + (sv_e * gg[..., 0]) ** 2 + sa**2 * gg[..., 0] ** 3 / 3.0
-    var_s = SIGMA_P_PX**2 + (sv_s * gg[..., 0]) ** 2 + sa**2 * gg[..., 0] ** 3 / 3.0
-    r_f = ps - (pe + ve * gg)
-    r_b = pe - (ps - vs * gg)
+    sv_e = np.where(ends["n"].to_numpy()[rows] >= 2, sa, stats["speed"])
+    sv_s = np.where(starts["n"].to_numpy()[cols] >= 2, sa, stats["speed"])
+    var_e = SIGMA_P_PX**2 + (sv_e * gg) ** 2 + sa**2 * gg**3 / 3.0
+    var_s = SIGMA_P_PX**2 + (sv_s * gg) ** 2 + sa**2 * gg**3 / 3.0
+    r_f = ps - (pe + ve * gg[:, None])
+    r_b = pe - (ps - vs * gg[:, None])
     half_d = 0.5 * len(dims)  # Gaussian normalisation: (d / 2) log(variance)
     cost = (
         0.5 * (r_f**2).sum(-1) / var_e
@@ -217,13 +239,12 @@ def link_costs(
         + 0.5 * (r_b**2).sum(-1) / var_s
         + half_d * np.log(var_s)
     )
-    dm = ends["major"].to_numpy(float)[:, None] - starts["major"].to_numpy(float)[None, :]
+    dm = ends["major"].to_numpy(float)[rows] - starts["major"].to_numpy(float)[cols]
     cost += np.where(np.isfinite(dm), 0.25 * (dm / stats["sigma_major"]) ** 2, 0.0)
     cost -= np.where(same, pf_bonus, 0.0)
-    rows, cols = np.nonzero(feasible)
-    c = cost[rows, cols]
+    rows, cols, c = rows[feasible], cols[feasible], cost[feasible]
     c = c - c.min() + 1.0 if c.size else c  # the matcher treats 0 as "no edge"
-    return coo_matrix((c, (rows, cols)), shape=g.shape)
+    return coo_matrix((c, (rows, cols)), shape=(len(ends), len(starts)))
 
 
 def _hermite(p0, v0, p1, v1, t0, t1, t):
@@ -352,24 +373,27 @@ def identity_decisions(df: pd.DataFrame, params: dict | None = None) -> pd.DataF
     if not len(ends):
         return pd.DataFrame({c: [] for c in cols})
     stats = motion_statistics(df, lab)
-    cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), 0.0).toarray()
-    feasible = cost > 0  # stored costs are >= 1; absent entries are infeasible
-    chosen = (ends["id"].to_numpy()[:, None] == starts["id"].to_numpy()[None, :]) & (
-        ends.index.to_numpy()[:, None] + 1 == starts.index.to_numpy()[None, :]
-    )
+    cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), 0.0).tocsr()
+    # the chosen continuation of end i: the same id's next tracklet
+    pos_s = {int(k): c for c, k in enumerate(starts.index.to_numpy())}
     rows = []
-    for i in range(len(ends)):
-        j = int(np.flatnonzero(chosen[i])[0])
-        alt = feasible[i] & ~chosen[i]
-        best = float(cost[i, alt].min()) if alt.any() else np.nan
+    for i, (k, fid) in enumerate(zip(ends.index.to_numpy(), ends["id"].to_numpy(), strict=True)):
+        j = pos_s.get(int(k) + 1)
+        if j is None or starts["id"].iat[j] != fid:
+            continue
+        lo, hi = cost.indptr[i], cost.indptr[i + 1]
+        cand, val = cost.indices[lo:hi], cost.data[lo:hi]  # feasible links of end i
+        alt = cand != j
+        own = float(val[~alt][0])
+        best = float(val[alt].min()) if alt.any() else np.nan
         rows.append(
             (
                 int(starts["t0"].iat[j]),
-                int(ends["id"].iat[i]),
+                int(fid),
                 int(starts["t0"].iat[j] - ends["t1"].iat[i]),
-                float(cost[i, j]),
+                own,
                 best,
-                best - float(cost[i, j]),
+                best - own,
                 int(alt.sum()),
             )
         )
