@@ -532,7 +532,7 @@ def cmd_report(a) -> None:
     from zf3d.io.experiment import load_experiment, load_yaml
     from zf3d.io.tables import TRACKS2D_COLUMNS, TRACKS3D_COLUMNS, atomic_path, read_table
     from zf3d.io.video import FrameSource
-    from zf3d.report import build_report
+    from zf3d.report import build_report, report_runtimes
 
     exp = load_experiment(a.experiment)
     out = Path(a.out)
@@ -561,9 +561,35 @@ def cmd_report(a) -> None:
         up3d=_up3d(out / "tracks3d.meta.yaml"),
     )
     dest = out / "report.html"
+    runtimes = _rule_runtimes(out / "logs")
+    text = text.replace("<!--runtimes-->", report_runtimes(runtimes))
     with atomic_path(dest) as tmp:
         tmp.write_text(text, encoding="utf-8")
     log.info("wrote %s (%.1f MB)", dest, dest.stat().st_size / 1e6)
+    # the experiment's final summary line
+    n_frames = max((int(t["frame"].max()) + 1 for t in tracks2d.values() if len(t)), default=0)
+    cov = pd.read_csv(summary)["coverage"].mean() * 100 if summary.is_file() else float("nan")
+    log.info(
+        "%s: %d fish, %d frames, %s, mean coverage %.1f %%, rules %.0f s in all",
+        exp.name,
+        exp.fish,
+        n_frames,
+        "stereo" if exp.stereo else "monocular",
+        cov,
+        sum(runtimes.values()),
+    )
+
+
+def _rule_runtimes(log_dir: Path) -> dict[str, float]:
+    """Seconds per rule log (``zf3d ... done in X s``, the last one of each log)."""
+    import re
+
+    out = {}
+    for path in sorted(log_dir.glob("*.log")) if log_dir.is_dir() else []:
+        hits = re.findall(r"zf3d \S+ done in ([0-9.]+) s", path.read_text(errors="replace"))
+        if hits:
+            out[path.stem] = float(hits[-1])
+    return out
 
 
 def cmd_run(a) -> None:
@@ -766,8 +792,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(getattr(args, "log", None), getattr(args, "verbose", False))
+    t0 = time.perf_counter()
     try:
         args.func(args)
+        # the report reads this line back from every rule's log (runtimes)
+        log.info("zf3d %s done in %.1f s", args.command, time.perf_counter() - t0)
     except Zf3dError as exc:
         root = logging.getLogger()
         root.handlers = [h for h in root.handlers if isinstance(h, logging.FileHandler)]

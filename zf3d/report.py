@@ -172,6 +172,14 @@ def _views3d(tracks3d: pd.DataFrame, up: tuple[float, float, float]) -> str:
     )
 
 
+def report_runtimes(runtimes: dict[str, float]) -> str:
+    """HTML line of the workflow's rule runtimes (seconds per rule log)."""
+    if not runtimes:
+        return ""
+    items = ", ".join(f"{html.escape(k)} {v:.1f} s" for k, v in runtimes.items())
+    return f'<p class="note">Runtime: {sum(runtimes.values()):.0f} s in all ({items}).</p>'
+
+
 def build_report(
     name: str,
     n_fish: int,
@@ -230,6 +238,7 @@ def build_report(
     )
 
     parts.append("<h2>Summary</h2>")
+    parts.append("<!--runtimes-->")  # filled by the caller, who reads the rule logs
     if summary is not None and len(summary):
         parts.append(_table(summary))
     else:

@@ -115,6 +115,9 @@ def test_mono_workflow(tmp_path):
     assert m["mota"] >= 0.85, m
     report = (out / "report.html").read_text()
     assert "monocular (2D)" in report and "Evaluation against the ground truth" in report
+    assert "Runtime: " in report and "track2d_top " in report  # from the rules' logs
+    final = (out / "logs" / "report.log").read_text()
+    assert "mono: 3 fish, 80 frames, monocular, mean coverage" in final
 
 
 def test_zf3d_run_writes_the_contract_into_out(tmp_path):

@@ -87,3 +87,11 @@ def test_report_renders_in_headless_chromium(tmp_path):
     loaded = re.search(r'data-figures-loaded="(\d+)"', body.group(0))
     assert n and loaded, body.group(0)
     assert int(n.group(1)) >= 5 and loaded.group(1) == n.group(1)
+
+
+def test_runtime_line():
+    from zf3d.report import report_runtimes
+
+    assert report_runtimes({}) == ""
+    line = report_runtimes({"track2d_top": 12.04, "fuse3d": 3.0})
+    assert "Runtime: 15 s in all" in line and "track2d_top 12.0 s" in line
