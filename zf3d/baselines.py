@@ -165,6 +165,7 @@ def hungarian_nn(
                         head[ids],
                         linked[ids].astype(float),
                         (~linked[ids]).astype(float),
+                        np.full(ids.size, np.nan),  # bend: not measured
                     ]
                 )
             )

@@ -11,7 +11,10 @@ histograms and Gaussian / double-Gaussian fits:
   ``L_t^pred`` from :func:`zf3d.track2d.predict_step_length` on the last three steps (the
   tracker's own definition);
 - ``turn_decay`` (``d``): least-squares slope, through the origin, of the turning angle
-  ``theta_t = wrap(delta_t - delta_{t-1})`` on ``theta_{t-1}``, clipped to [0, 1];
+  ``theta_t = wrap(delta_t - delta_{t-1})`` on the tracker's predictor of it: ``theta_{t-1}``
+  itself, or, where the table has the body ``bend`` (:func:`zf3d.track2d.track`),
+  ``|theta_{t-1}|`` to the side the body was bent to (0 for a straight body), clipped to
+  [0, 1];
 - ``sigma_theta1_deg`` < ``sigma_theta2_deg`` and ``theta_mix`` (weight of the narrow
   component): maximum-likelihood (EM) fit of two zero-mean Gaussians to the turning residual
   ``theta_t - d theta_{t-1}``, the noise the tracker adds around ``theta_t``.
@@ -30,7 +33,7 @@ import pandas as pd
 import yaml
 
 from zf3d.errors import Zf3dError
-from zf3d.track2d import predict_step_length, wrap180
+from zf3d.track2d import BEND_MIN, predict_step_length, wrap180
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +124,9 @@ def motion_samples(
     dict
         ``step`` (px/frame, every step), ``step_id``; ``residual`` (px/frame, step minus
         its third-order prediction from the three previous steps), ``residual_id``;
-        ``theta``, ``theta_prev`` (deg, consecutive turning angles), ``turn_id``;
+        ``theta``, ``theta_prev`` (deg: turning angles and the tracker's predictor of each,
+        the previous turning angle, signed by the body bend where the table has it),
+        ``turn_id``;
         ``n_segments``, ``n_turn_outliers``. ``*_id`` arrays give the fish of each sample.
     """
     seg = confident_segments(tracks, min_len=min_len)
@@ -141,6 +146,12 @@ def motion_samples(
         theta = wrap180(np.diff(g["angle"].to_numpy(float)))
         if theta.size >= 2:
             t, tp = theta[1:], theta[:-1]
+            if "bend" in g:
+                # the tracker's predictor of theta_t: |theta_{t-1}| to the side the body
+                # is bent to at t-1 (0 if straight); the last change where not measured
+                bend = g["bend"].to_numpy(float)[1:-1]
+                side = np.where(np.abs(bend) >= BEND_MIN, np.sign(bend), 0.0)
+                tp = np.where(np.isnan(bend), tp, side * np.abs(tp))
             good = (np.abs(t) <= max_turn_deg) & (np.abs(tp) <= max_turn_deg)
             n_out += int((~good).sum())
             th.append(t[good])
@@ -463,7 +474,7 @@ def motion_figure(tracks: pd.DataFrame, fit: dict, path: str | Path) -> None:
     ax.plot(xs, d * xs, "C3", label=f"d = {d:.3f}")
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
-    ax.set_xlabel(r"$\theta_{t-1}$ (deg)")
+    ax.set_xlabel(r"$\theta_{t-1}$, to the side of the bend where measured (deg)")
     ax.set_ylabel(r"$\theta_t$ (deg)")
     ax.set_title("turn attenuation (eq. 6)")
     ax.legend(fontsize=8)

@@ -75,7 +75,9 @@ DEFAULTS: dict = {
     "stitch": dict(stitching.DEFAULTS),
 }
 
-OUTPUT_COLUMNS = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting"]
+OUTPUT_COLUMNS = [
+    "frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting", "bend"
+]  # fmt: skip
 
 N_POINTS = 80  # sample points per particle ellipse
 EXTRA_SLOT_PENALTY = 0.3  # score cost of each fish beyond a blob's area-estimated capacity
@@ -852,6 +854,7 @@ class ParticleTracker:
             "angle": self.head.copy(),
             "n_in_blob": n_in,
             "coasting": np.zeros(self.n, dtype=bool),
+            "bend": np.full(self.n, np.nan),
         }
 
     def update(self, labels: np.ndarray, blobs: pd.DataFrame) -> dict | None:
@@ -990,12 +993,14 @@ class ParticleTracker:
             by_shape = shape_head(axis[isolated], blobs["skew"].to_numpy(float)[k])
             head[isolated] = np.where(np.isnan(by_shape), head[isolated], by_shape)
         # body bend in the head's frame; a merged fish's bend is not measured: no turn
+        bend_out = np.full(n, np.nan)
         if has_shape:
             self.bend = np.zeros(n)
             if isolated.any():
                 along = np.abs(wrap180(head[isolated] - axis[isolated])) <= 90.0
                 bend = blobs["bend"].to_numpy(float)[assigned[isolated]]
                 self.bend[isolated] = np.where(along, bend, -bend)
+                bend_out[isolated] = self.bend[isolated]
 
         # ---- appearance: running mean length / width of isolated, single-sized blobs
         if isolated.any():
@@ -1037,6 +1042,7 @@ class ParticleTracker:
             "angle": head,
             "n_in_blob": n_in_blob,
             "coasting": coasting,
+            "bend": bend_out,
         }
 
 
@@ -1072,10 +1078,12 @@ def track(
     Returns
     -------
     DataFrame
-        ``frame, id, x, y, major, minor, angle, n_in_blob, coasting``: positions (px), full
-        axes (px), head direction (deg, (-180, 180]), fish assigned to the same blob (1 =
-        isolated, 0 = coasting) and whether the fish had no observation. Exactly ``n_fish``
-        rows per frame from the first frame where the blobs can hold ``n_fish`` fish.
+        ``frame, id, x, y, major, minor, angle, n_in_blob, coasting, bend``: positions (px),
+        full axes (px), head direction (deg, (-180, 180]), fish assigned to the same blob
+        (1 = isolated, 0 = coasting), whether the fish had no observation, and the body bend
+        in the head's frame (rad, > 0 bent towards increasing angles; NaN unless the fish
+        is alone in its blob). Exactly ``n_fish`` rows per frame from the first frame where
+        the blobs can hold ``n_fish`` fish.
 
     Raises
     ------
@@ -1327,6 +1335,7 @@ def unlinked_detections(det: pd.DataFrame) -> pd.DataFrame:
             if "occluded" in det
             else np.ones(n, int),
             "coasting": np.zeros(n, bool),
+            "bend": np.full(n, np.nan),
         }
     )
     return out.sort_values("frame", kind="stable").reset_index(drop=True)

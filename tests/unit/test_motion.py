@@ -68,14 +68,16 @@ def simulate_tracks(
                     delta = float(wrap180(delta + theta))
                     x += L[k - 1] * np.cos(np.radians(delta))
                     y += L[k - 1] * np.sin(np.radians(delta))
-                rows.append((frame, fish, x, y, 40.0, 8.0, delta, 1, False))
+                rows.append((frame, fish, x, y, 40.0, 8.0, delta, 1, False, np.nan))
                 frame += 1
             # separator frame: merged or coasting (position jumps, heading keeps its model)
             sig = p["sigma_theta1_deg"] if rng.random() < p["theta_mix"] else None
             theta = p["turn_decay"] * theta + (sig or p["sigma_theta2_deg"]) * rng.standard_normal()
             delta = float(wrap180(delta + theta))
             merged = b % 2 == 0
-            rows.append((frame, fish, x, y, 40.0, 8.0, delta, 2 if merged else 1, not merged))
+            rows.append(
+                (frame, fish, x, y, 40.0, 8.0, delta, 2 if merged else 1, not merged, np.nan)
+            )
             frame += 1
     return pd.DataFrame(rows, columns=OUTPUT_COLUMNS)
 
@@ -222,3 +224,23 @@ def test_cli_too_few_steps(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("zf3d fit-motion: error: fit-motion: too few confident steps")
     assert not Path(tmp_path / "m.yaml").exists()
+
+
+def test_turn_decay_uses_the_bend_side_when_the_tracks_have_it():
+    from zf3d.motion import fit_motion
+
+    rng = np.random.default_rng(3)
+    rows, delta, theta, x, y = [], 0.0, 5.0, 100.0, 100.0
+    for f in range(3000):
+        # the body bend says the side of the next turn; the last turn's sign says nothing
+        bend = rng.choice([-0.5, 0.5])
+        rows.append((f, 0, x, y, 40.0, 8.0, delta, 1, False, bend))
+        theta = np.sign(bend) * 0.5 * abs(theta) + rng.normal(0, 3.0)
+        delta = float(wrap180(delta + theta))
+        x += 2.0 * np.cos(np.radians(delta))
+        y += 2.0 * np.sin(np.radians(delta))
+    df = pd.DataFrame(rows, columns=OUTPUT_COLUMNS)
+    with_bend = fit_motion(df)
+    without = fit_motion(df.drop(columns="bend"))
+    assert abs(with_bend["turn_decay"] - 0.5) < 0.05
+    assert without["turn_decay"] < 0.1  # the old predictor sees no attenuation
