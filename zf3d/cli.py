@@ -468,6 +468,29 @@ def cmd_import_3dzef(a) -> None:
     log.info("experiment written to %s; run: zf3d run %s --out RESULTS", out, out)
 
 
+def cmd_relabel2d(a) -> None:
+    from zf3d.fuse3d import relabel_2d
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import read_table, write_table
+
+    exp = load_experiment(a.experiment)
+    if a.view not in exp.views:
+        raise Zf3dError(f"{exp.root / 'experiment.yaml'}: no view {a.view!r} (views: {exp.views})")
+    out = Path(a.out)
+    fused = read_table(out / "tracks3d.csv", ["frame", "id", f"id_{a.view}"])
+    t2 = read_table(out / "tracks2d" / f"{a.view}.csv", ["frame", "id", "x", "y"])
+    res = relabel_2d(t2, fused, a.view)
+    dest = out / "tracks2d_3d" / f"{a.view}.csv"
+    write_table(res, dest)
+    log.info(
+        "%s: %d of %d rows carry a 3D identity -> %s",
+        a.view,
+        int((res["id"] >= 0).sum()),
+        len(res),
+        dest,
+    )
+
+
 def cmd_planar(a) -> None:
     from zf3d import planar
     from zf3d.io.calibration import read_calibration
@@ -755,6 +778,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="known number of objects: in frames where GT has fewer, as many unmatched "
         "predictions are not scored (objects the truth leaves out, e.g. during crossings)",
     )
+
+    p = stage(
+        "relabel2d",
+        cmd_relabel2d,
+        "stereo: a view's 2D tracks with the 3D identities -> OUT/tracks2d_3d/VIEW.csv",
+    )
+    p.add_argument("--view", required=True)
 
     p = stage(
         "planar",

@@ -619,3 +619,48 @@ def fuse(
         float(np.nanmedian(res["reproj_px"])) if res["reproj_px"].notna().any() else float("nan"),
     )
     return res
+
+
+def relabel_2d(tracks2d: pd.DataFrame, fused: pd.DataFrame, view: str) -> pd.DataFrame:
+    """One view's 2D tracks with the 3D identities.
+
+    Every 3D row records the 2D id it used in each view (``id_<view>``). A 2D row used by a
+    3D track takes that track's id; the other rows of the same 2D id (frames where the 3D
+    track coasted or used another candidate) take the 3D id of the nearest use before and
+    after when both agree, else -1 (undecided: the 2D and 3D identities part there).
+
+    Parameters
+    ----------
+    tracks2d : DataFrame
+        The view's 2D tracks (``frame, id, x, y, ...``).
+    fused : DataFrame
+        The 3D tracks with ``id_<view>`` (:func:`fuse`).
+    view : str
+
+    Returns
+    -------
+    DataFrame
+        ``tracks2d`` sorted by frame with ``id`` the 3D id (-1 undecided) and ``id2d`` the
+        2D tracker's id.
+
+    Raises
+    ------
+    Zf3dError
+        ``fused`` has no ``id_<view>`` column.
+    """
+    col = f"id_{view}"
+    if col not in fused:
+        raise Zf3dError(f"relabel_2d: the 3D tracks have no {col} column (view {view!r})")
+    used = fused.loc[fused[col] >= 0, ["frame", col, "id"]].rename(
+        columns={col: "id2d", "id": "id3d"}
+    )
+    used = used.drop_duplicates(["frame", "id2d"])
+    t = tracks2d.rename(columns={"id": "id2d"}).sort_values(["id2d", "frame"])
+    t = t.merge(used, on=["frame", "id2d"], how="left")
+    g = t.groupby("id2d")["id3d"]
+    before, after = g.ffill(), g.bfill()
+    fill = np.where(before.to_numpy() == after.to_numpy(), before.to_numpy(), np.nan)
+    ids = np.where(t["id3d"].notna(), t["id3d"].to_numpy(), fill)
+    t["id"] = np.where(np.isnan(ids), -1, ids).astype(np.int64)
+    cols = ["frame", "id", "id2d"] + [c for c in tracks2d.columns if c not in ("frame", "id")]
+    return t[cols].sort_values(["frame", "id"], kind="stable").reset_index(drop=True)

@@ -76,6 +76,8 @@ class Target:
             files.append(f"{o}/calibration.yaml")
         if e.stereo:
             files += [f"{o}/tracks3d.csv"]
+            # views linked in 2D (with a video) also get their tracks with the 3D ids
+            files += [f"{o}/tracks2d_3d/{v}.csv" for v in e.views if e.video(v) is not None]
             if self.has_gt3d:
                 files.append(f"{o}/evaluation.json")
         elif self.has_gt2d:

@@ -72,6 +72,8 @@ def test_stereo_output_contract(stereo_run):
         "report.html",
         "logs/report.log",
         "tracks3d.ply",
+        "tracks2d_3d/top.csv",
+        "tracks2d_3d/front.csv",
     ]:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     t3 = pd.read_csv(out / "tracks3d.csv")

@@ -1,5 +1,6 @@
 import numpy as np
 import pandas as pd
+import pytest
 
 from zf3d.evaluate import evaluate
 from zf3d.fuse3d import associate, fuse, link3d
@@ -107,3 +108,25 @@ def test_relink_undoes_a_3d_swap_across_an_interaction():
     # without isolated rows (external detections: no 2D identity) nothing changes
     unlinked = {v: g.assign(id=-1) for v, g in tracks.items()}
     pd.testing.assert_frame_equal(relink(linked, unlinked), linked)
+
+
+def test_relabel_2d_gives_the_views_the_3d_identities():
+    from zf3d.errors import Zf3dError
+    from zf3d.fuse3d import relabel_2d
+
+    t2 = pd.DataFrame(
+        {"frame": np.repeat(np.arange(6), 2), "id": np.tile([0, 1], 6), "x": 1.0, "y": 2.0}
+    )
+    # 3D id 7 uses 2D id 1 except at frames 2 (coasting) and 5 (it took 2D id 0)
+    rows = []
+    for f in range(6):
+        rows.append((f, 7, 0 if f == 5 else (-1 if f == 2 else 1)))
+        rows.append((f, 3, 0 if f < 4 else -1))
+    fused = pd.DataFrame(rows, columns=["frame", "id", "id_top"])
+    out = relabel_2d(t2, fused, "top")
+    get = {(int(r.frame), int(r.id2d)): int(r.id) for r in out.itertuples()}
+    assert [get[(f, 1)] for f in range(6)] == [7, 7, 7, 7, 7, -1]  # gap filled; end unknown
+    assert [get[(f, 0)] for f in range(6)] == [3, 3, 3, 3, -1, 7]  # 3 then 7: undecided between
+    assert list(out.columns[:3]) == ["frame", "id", "id2d"] and len(out) == len(t2)
+    with pytest.raises(Zf3dError, match="id_front"):
+        relabel_2d(t2, fused, "front")

@@ -32,3 +32,20 @@ rule planar:
         "../envs/zf3d.yaml"
     shell:
         "zf3d planar {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"
+
+
+rule relabel2d:
+    input:
+        tracks3d="{out}/tracks3d.csv",
+        tracks2d="{out}/tracks2d/{view}.csv",
+    output:
+        "{out}/tracks2d_3d/{view}.csv",
+    params:
+        exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+    log:
+        "{out}/logs/relabel2d_{view}.log",
+    conda:
+        "../envs/zf3d.yaml"
+    shell:
+        "zf3d relabel2d {params.exp:q} --out {wildcards.out:q} --view {wildcards.view} "
+        "--log {log:q}"
