@@ -90,6 +90,7 @@ properties:
           accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: "White-noise acceleration, mm/s^2."}
           robust: {enum: [huber, cauchy, none], default: huber}
           robust_k: {type: number, exclusiveMinimum: 0, default: 1.345}
+          fixed_lag_s: {type: number, minimum: 0, default: 0.0, description: "0: smooth each track at once (offline). > 0: GTSAM's BatchFixedLagSmoother with this lag, s; each frame is final once the lag has passed (online / streaming use)."}
   planar:
     type: object
     default: {}

@@ -54,6 +54,7 @@ DEFAULTS = {
         "accel_sigma_mm_s2": 3000.0,
         "robust": "huber",
         "robust_k": 1.345,
+        "fixed_lag_s": 0.0,
     },
 }
 _BIG = 1e6
@@ -550,7 +551,7 @@ def fuse(
         prior), ``reproj_px`` (reprojection error of the raw measurement), ``id_<view>``
         (the 2D id used in each view, -1 if none).
     """
-    from zf3d.smooth import smooth_track  # the only gtsam user
+    from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
 
     p = with_defaults(params)
     if len(group) < 2:
@@ -574,15 +575,17 @@ def fuse(
         dense = g.set_index("frame").reindex(frames)
         meas = dense[["x", "y", "z"]].to_numpy(float)
         if sm["enabled"]:
-            res = smooth_track(
-                meas,
-                fps,
-                covariances=covariances(dense),
-                measurement_sigma_mm=sm["measurement_sigma_mm"],
-                accel_sigma_mm_s2=sm["accel_sigma_mm_s2"],
-                robust=sm["robust"],
-                robust_k=sm["robust_k"],
-            )
+            kw = {
+                "covariances": covariances(dense),
+                "measurement_sigma_mm": sm["measurement_sigma_mm"],
+                "accel_sigma_mm_s2": sm["accel_sigma_mm_s2"],
+                "robust": sm["robust"],
+                "robust_k": sm["robust_k"],
+            }
+            if sm["fixed_lag_s"] > 0:  # streaming: each frame final after the lag
+                res = smooth_track_fixed_lag(meas, fps, sm["fixed_lag_s"], **kw)
+            else:
+                res = smooth_track(meas, fps, **kw)
             pos, vel, sig = res.positions, res.velocities, res.sigma
         else:
             pos = meas

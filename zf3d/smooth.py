@@ -12,6 +12,10 @@ per frame. Factors, in the order of GTSAM's examples:
   the motion prior;
 - initial values: measurements interpolated over gaps, finite-difference velocities;
 - optimizer: Levenberg-Marquardt; marginal covariances of the positions.
+
+:func:`smooth_track` solves the whole track at once (offline). :func:`smooth_track_fixed_lag`
+streams it through GTSAM's ``BatchFixedLagSmoother``: the same factors, and each frame's
+position is final once ``lag`` later frames have been seen, for online use.
 """
 
 from __future__ import annotations
@@ -145,3 +149,96 @@ def smooth_track(
         except RuntimeError as exc:  # indeterminate system: keep NaN, say so
             log.warning("marginal covariances unavailable: %s", exc)
     return SmoothResult(positions, velocities, sigma)
+
+
+def smooth_track_fixed_lag(
+    points: np.ndarray,
+    fps: float,
+    lag_s: float,
+    covariances: np.ndarray | None = None,
+    measurement_sigma_mm: float = 1.0,
+    accel_sigma_mm_s2: float = 3000.0,
+    robust: str = "huber",
+    robust_k: float = 1.345,
+) -> SmoothResult:
+    """Smooth one fish's triangulated points online, with a fixed lag.
+
+    The factors of :func:`smooth_track`, added frame by frame to a
+    ``gtsam.BatchFixedLagSmoother``; frame ``k``'s position is read when frame
+    ``k + lag`` arrives (the last ``lag`` frames at the end), so it depends on no
+    measurement later than ``k + lag``.
+
+    Parameters
+    ----------
+    points, fps, covariances, measurement_sigma_mm, accel_sigma_mm_s2, robust, robust_k
+        As in :func:`smooth_track`.
+    lag_s : float
+        Smoother lag, s (> 0).
+
+    Returns
+    -------
+    SmoothResult
+        ``sigma`` is NaN (no marginals in the streaming mode).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    ok = np.isfinite(pts).all(axis=1)
+    if not ok.any():
+        raise ValueError("smooth_track_fixed_lag needs at least one finite point")
+    if not lag_s > 0:
+        raise ValueError(f"lag_s must be positive, got {lag_s}")
+    dt = 1.0 / fps
+    lag_frames = max(int(round(lag_s * fps)), 1)
+
+    # Noise models.
+    if robust == "huber":
+        kernel = gtsam.noiseModel.mEstimator.Huber.Create(robust_k)
+    elif robust == "cauchy":
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k)
+    else:
+        kernel = None
+    isotropic = gtsam.noiseModel.Isotropic.Sigma(3, measurement_sigma_mm)
+    q_psd = np.full((3, 1), accel_sigma_mm_s2**2 * dt)
+    slow = gtsam.noiseModel.Isotropic.Sigma(3, 1e3)  # weak priors before the first point
+
+    # half a frame of slack: frame k - lag is still in the window at frame k
+    smoother = gtsam.BatchFixedLagSmoother((lag_frames + 0.5) * dt)
+    positions = np.full((n, 3), np.nan)
+    velocities = np.full((n, 3), np.nan)
+    first = int(np.flatnonzero(ok)[0])
+    guess_x, guess_v = pts[first].copy(), np.zeros(3)
+    for k in range(n):
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        if ok[k]:
+            base = isotropic
+            if covariances is not None and np.isfinite(covariances[k]).all():
+                base = gtsam.noiseModel.Gaussian.Covariance(covariances[k])
+            noise = base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
+            graph.add(gtsam.PriorFactorPoint3(X(k), pts[k], noise))
+        if k == 0:
+            # the first state: weak priors, so the graph is determined before any motion
+            graph.add(gtsam.PriorFactorPoint3(X(0), guess_x, slow))
+            graph.add(gtsam.PriorFactorPoint3(V(0), np.zeros(3), slow))
+        else:
+            graph.add(
+                gtsam.WnoaMotionFactorPoint3(
+                    gtsam.StateData(X(k - 1), V(k - 1), (k - 1) * dt),
+                    gtsam.StateData(X(k), V(k), k * dt),
+                    q_psd,
+                )
+            )
+            guess_x = guess_x + guess_v * dt
+        values.insert(X(k), guess_x)
+        values.insert(V(k), guess_v)
+        stamps[X(k)] = stamps[V(k)] = k * dt
+        smoother.update(graph, values, stamps)
+        guess_x = smoother.calculateEstimatePoint3(X(k))
+        guess_v = smoother.calculateEstimatePoint3(V(k))
+        j = k - lag_frames
+        if j >= 0:  # frame j leaves the window: its estimate is final
+            positions[j] = smoother.calculateEstimatePoint3(X(j))
+            velocities[j] = smoother.calculateEstimatePoint3(V(j))
+    for j in range(max(n - lag_frames, 0), n):
+        positions[j] = smoother.calculateEstimatePoint3(X(j))
+        velocities[j] = smoother.calculateEstimatePoint3(V(j))
+    return SmoothResult(positions, velocities, np.full(n, np.nan))

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from zf3d.smooth import smooth_track
 
@@ -35,3 +36,25 @@ def test_robust_noise_limits_an_outlier():
     e_h = np.linalg.norm(huber.positions[60] - true[60])
     e_p = np.linalg.norm(plain.positions[60] - true[60])
     assert e_h < 0.5 * e_p
+
+
+def test_fixed_lag_matches_batch_and_never_looks_past_the_lag():
+    from zf3d.smooth import smooth_track, smooth_track_fixed_lag
+
+    rng = np.random.default_rng(0)
+    t = np.arange(240) / 30.0
+    truth = np.column_stack([60 * np.sin(t), 40 * np.cos(0.7 * t), 550 + 10 * t])
+    meas = truth + rng.normal(0.0, 1.0, truth.shape)
+    meas[100:110] = np.nan  # a gap bridged by the motion prior
+    batch = smooth_track(meas, 30.0, covariance=False)
+    lag = smooth_track_fixed_lag(meas, 30.0, 0.5)
+    assert np.isfinite(lag.positions).all() and np.isnan(lag.sigma).all()
+    assert np.abs(lag.positions - batch.positions).max() < 0.5  # mm, a 15-frame lag
+    # causal: a change at frame 200 leaves every frame before 200 - lag untouched
+    moved = meas.copy()
+    moved[200] += 50.0
+    again = smooth_track_fixed_lag(moved, 30.0, 0.5)
+    np.testing.assert_array_equal(again.positions[:185], lag.positions[:185])
+    assert np.abs(again.positions[185:] - lag.positions[185:]).max() > 0.1
+    with pytest.raises(ValueError, match="lag_s"):
+        smooth_track_fixed_lag(meas, 30.0, 0.0)
