@@ -49,6 +49,25 @@ class SmoothResult:
     sigma: np.ndarray
 
 
+def _measurement_noise(covariances, sigma_mm: float, robust: str, robust_k: float):
+    """Frame index -> robust noise model of that frame's triangulated point."""
+    if robust == "huber":
+        kernel = gtsam.noiseModel.mEstimator.Huber.Create(robust_k)
+    elif robust == "cauchy":
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k)
+    else:
+        kernel = None
+    isotropic = gtsam.noiseModel.Isotropic.Sigma(3, sigma_mm)
+
+    def noise(k: int):
+        base = isotropic
+        if covariances is not None and np.isfinite(covariances[k]).all():
+            base = gtsam.noiseModel.Gaussian.Covariance(covariances[k])
+        return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
+
+    return noise
+
+
 def smooth_track(
     points: np.ndarray,
     fps: float,
@@ -90,19 +109,7 @@ def smooth_track(
     q = accel_sigma_mm_s2**2 * dt
 
     # Noise models.
-    if robust == "huber":
-        kernel = gtsam.noiseModel.mEstimator.Huber.Create(robust_k)
-    elif robust == "cauchy":
-        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k)
-    else:
-        kernel = None
-    isotropic = gtsam.noiseModel.Isotropic.Sigma(3, measurement_sigma_mm)
-
-    def meas_noise(k: int):
-        base = isotropic
-        if covariances is not None and np.isfinite(covariances[k]).all():
-            base = gtsam.noiseModel.Gaussian.Covariance(covariances[k])
-        return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
+    meas_noise = _measurement_noise(covariances, measurement_sigma_mm, robust, robust_k)
 
     # Graph.
     graph = gtsam.NonlinearFactorGraph()
@@ -191,13 +198,7 @@ def smooth_track_fixed_lag(
     lag_frames = max(int(round(lag_s * fps)), 1)
 
     # Noise models.
-    if robust == "huber":
-        kernel = gtsam.noiseModel.mEstimator.Huber.Create(robust_k)
-    elif robust == "cauchy":
-        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k)
-    else:
-        kernel = None
-    isotropic = gtsam.noiseModel.Isotropic.Sigma(3, measurement_sigma_mm)
+    meas_noise = _measurement_noise(covariances, measurement_sigma_mm, robust, robust_k)
     q_psd = np.full((3, 1), accel_sigma_mm_s2**2 * dt)
     slow = gtsam.noiseModel.Isotropic.Sigma(3, 1e3)  # weak priors before the first point
 
@@ -210,11 +211,7 @@ def smooth_track_fixed_lag(
     for k in range(n):
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         if ok[k]:
-            base = isotropic
-            if covariances is not None and np.isfinite(covariances[k]).all():
-                base = gtsam.noiseModel.Gaussian.Covariance(covariances[k])
-            noise = base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
-            graph.add(gtsam.PriorFactorPoint3(X(k), pts[k], noise))
+            graph.add(gtsam.PriorFactorPoint3(X(k), pts[k], meas_noise(k)))
         if k == 0:
             # the first state: weak priors, so the graph is determined before any motion
             graph.add(gtsam.PriorFactorPoint3(X(0), guess_x, slow))
