@@ -515,10 +515,11 @@ def relink(linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]) -> pd.DataFram
     # (the top view's body length as an appearance term was tried: 3D IDF1 over the demo's
     # three tracker seeds 0.854 -> 0.830, so the link costs are motion only)
     df = linked.assign(n_in_blob=np.where(alone, 1, 2), coasting=False)
-    out = stitch(df, None, dims=("x", "y", "z"), complete=False)
-    changed = int((out.groupby("id").size() != df.groupby("id").size()).sum())
-    log.info("relink: 3D tracks re-linked across interactions (%d ids changed rows)", changed)
-    return out.drop(columns=["n_in_blob", "coasting"])
+    df = df.assign(_row=np.arange(len(df)))
+    out = stitch(df, None, dims=("x", "y", "z"), complete=False)  # logs the changed links
+    changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())
+    log.info("relink: %d of %d 3D rows changed identity", changed, len(df))
+    return out.drop(columns=["n_in_blob", "coasting", "_row"])
 
 
 def fuse(

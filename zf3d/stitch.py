@@ -309,7 +309,7 @@ def stitch(
         changed = int((ends["id"].to_numpy()[r] != starts["id"].to_numpy()[c]).sum())
         log.info(
             "stitch: %d tracklets, %d links, %d changed from the filter's "
-            "(sigma_a %.2f px/frame^2, max step %.1f px/frame)",
+            "(sigma_a %.2f /frame^2, max step %.1f /frame, in the table's units)",
             len(tab),
             len(ends),
             changed,
