@@ -72,8 +72,16 @@ DEFAULTS: dict = {
     "chunk_frames": 0,
     "workers": 1,
     "fit_motion": False,
+    "per_fish": {},
     "stitch": dict(stitching.DEFAULTS),
 }
+MOTION_PARAM_KEYS = (
+    "sigma_v_px",
+    "sigma_theta1_deg",
+    "sigma_theta2_deg",
+    "theta_mix",
+    "turn_decay",
+)
 
 OUTPUT_COLUMNS = [
     "frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob", "coasting", "bend"
@@ -144,10 +152,20 @@ def params_with_defaults(params: dict | None) -> dict:
         ("workers", int(p["workers"]) >= 1, "an integer >= 1"),
         ("fit_motion", isinstance(p["fit_motion"], bool), "true or false"),
         ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
+        ("per_fish", isinstance(p["per_fish"], dict), "a mapping fish id -> motion keys"),
     ]
     for key, ok, want in checks:
         if not ok:
             raise Zf3dError(f"track2d.{key} = {p[key]!r}: must be {want}")
+    for fid, d in p["per_fish"].items():
+        bad = (
+            sorted(set(d) - set(MOTION_PARAM_KEYS)) if isinstance(d, dict) else ["(not a mapping)"]
+        )
+        if bad or not str(fid).lstrip("-").isdigit():
+            keys = ", ".join(MOTION_PARAM_KEYS)
+            raise Zf3dError(
+                f"track2d.per_fish[{fid!r}]: expected a fish id -> {{{keys}}} mapping, got {d!r}"
+            )
     p["stitch"] = stitching.params_with_defaults(p["stitch"])
     return p
 
@@ -243,8 +261,8 @@ def motion_means(
         ``+-turn_decay |delta_{t-1} - delta_{t-2}|``, eq. (6), turning to the side the
         body is bent to. ``"uniform"``: constant velocity, the last step along the last
         head direction (the paper's Fig. 5 comparison).
-    turn_decay : float
-        Attenuation constant ``d`` of eq. (6).
+    turn_decay : float or ndarray, shape (n,)
+        Attenuation constant ``d`` of eq. (6), pooled or per fish.
     bend : ndarray, shape (n,), optional
         Body bend in the head's frame, rad (> 0: bent, and turning, towards increasing
         angles). A straight body (``|bend| < BEND_MIN``) predicts no turn, as the paper's
@@ -309,7 +327,8 @@ def predict(
     turn_mean : ndarray, shape (n,)
         Predicted signed turn ``theta_t`` per fish, deg.
     params : dict
-        ``sigma_v_px``, ``sigma_theta1_deg``, ``sigma_theta2_deg``, ``theta_mix``.
+        ``sigma_v_px``, ``sigma_theta1_deg``, ``sigma_theta2_deg``, ``theta_mix``: scalars,
+        or arrays of shape (n,) (one value per fish).
     rng : numpy.random.Generator
     broad_sigma : ndarray, shape (n,), optional
         Std of a broad isotropic prior around each particle's last position, px (orientation
@@ -326,8 +345,12 @@ def predict(
         Predicted particle positions (px) and head directions (deg, (-180, 180]).
     """
     n, n_part = delta.shape
-    s1, s2, mix = params["sigma_theta1_deg"], params["sigma_theta2_deg"], params["theta_mix"]
-    step = step_mean[:, None] + params["sigma_v_px"] * rng.standard_normal((n, n_part))
+
+    def per_fish(key):  # a scalar, or one value per fish (shape (n,))
+        return np.broadcast_to(np.asarray(params[key], dtype=np.float64), (n,))[:, None]
+
+    s1, s2, mix = per_fish("sigma_theta1_deg"), per_fish("sigma_theta2_deg"), per_fish("theta_mix")
+    step = step_mean[:, None] + per_fish("sigma_v_px") * rng.standard_normal((n, n_part))
     move_dir = np.radians(delta + turn_mean[:, None] + sample_turn(rng, (n, n_part), s1, s2, mix))
     new_delta = wrap180(delta + turn_mean[:, None] + sample_turn(rng, (n, n_part), s1, s2, mix))
     new_pos = pos + step[..., None] * np.stack([np.cos(move_dir), np.sin(move_dir)], axis=-1)
@@ -341,7 +364,8 @@ def predict(
             sig_p = np.broadcast_to(sig[:, None], (n, n_part))[broad]
             nb = int(broad.sum())
             new_pos[broad] = pos[broad] + sig_p[:, None] * rng.standard_normal((nb, 2))
-            new_delta[broad] = wrap180(delta[broad] + s2 * rng.standard_normal(nb))
+            s2_p = np.broadcast_to(s2, (n, n_part))[broad]
+            new_delta[broad] = wrap180(delta[broad] + s2_p * rng.standard_normal(nb))
     return new_pos, new_delta
 
 
@@ -784,6 +808,12 @@ class ParticleTracker:
         self.rng = rng
         self.n_part = int(self.p["particles"])
         self.unit = unit_disc_points(N_POINTS)
+        # motion parameters per fish: the pooled values, overridden by per_fish entries
+        self.motion = {k: np.full(self.n, float(self.p[k])) for k in MOTION_PARAM_KEYS}
+        for fid, d in self.p["per_fish"].items():
+            if 0 <= int(fid) < self.n:
+                for k, v in d.items():
+                    self.motion[k][int(fid)] = float(v)
         self.initialised = False
 
     # -- helpers
@@ -882,14 +912,23 @@ class ParticleTracker:
         # ---- predict
         steps = np.linalg.norm(np.diff(self.pos_hist, axis=1), axis=-1)  # (n, 3) newest first
         step_mean, turn_mean = motion_means(
-            steps, self.ang_hist, p["motion_model"], p["turn_decay"], self.bend
+            steps, self.ang_hist, p["motion_model"], self.motion["turn_decay"], self.bend
         )
         short = self.hist_len < self.HIST
         step_mean = np.where(short, 0.0, step_mean)
         turn_mean = np.where(self.hist_len < 2, 0.0, turn_mean)
-        broad = np.maximum(2.0 * p["sigma_v_px"], 0.5 * self.a) * (1.0 + self.coast_count)
+        sv = self.motion["sigma_v_px"]
+        broad = np.maximum(2.0 * sv, 0.5 * self.a) * (1.0 + self.coast_count)
         self.pos, self.delta = predict(
-            self.pos, self.delta, step_mean, turn_mean, p, rng, broad, short, BROAD_FRACTION
+            self.pos,
+            self.delta,
+            step_mean,
+            turn_mean,
+            {**p, **self.motion},
+            rng,
+            broad,
+            short,
+            BROAD_FRACTION,
         )
 
         # ---- score particles against blobs, assign fish to blobs
@@ -1418,6 +1457,9 @@ def _track_fitted(source, n_fish: int, p: dict) -> pd.DataFrame:
         log.warning("%s: motion fit failed (%s); keeping the first pass", source.path, err)
         return first
     fitted = motion.motion_params(fit)
+    # Pooled parameters: per-fish fits (fit["per_fish"], usable through track2d.per_fish)
+    # cost identities on the synthetic 5 fish (4 seeds, stitched IDF1 0.996 -> 0.994,
+    # switches 1.0 -> 6.5), whose fish share one motion model.
     log.info("%s: motion parameters fitted on the first pass: %s", source.path, fitted)
     return track_source(source, n_fish, {**p, **fitted, "fit_motion": False})
 

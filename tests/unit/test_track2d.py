@@ -457,3 +457,21 @@ def test_turn_side_comes_from_the_body_bend():
     np.testing.assert_allclose(turn, [10.0, -10.0, 0.0, 10.0])
     _, turn = motion_means(steps, ang, "uniform", 0.5, bend)
     np.testing.assert_allclose(turn, 0.0)
+
+
+def test_motion_parameters_per_fish():
+    from zf3d.track2d import ParticleTracker, predict
+
+    rng = np.random.default_rng(0)
+    pos = np.zeros((2, 4000, 2))
+    delta = np.zeros((2, 4000))
+    p = params_with_defaults({"per_fish": {1: {"sigma_v_px": 5.0}}, "sigma_v_px": 0.5})
+    tracker = ParticleTracker(2, p, rng)
+    np.testing.assert_allclose(tracker.motion["sigma_v_px"], [0.5, 5.0])
+    np.testing.assert_allclose(tracker.motion["turn_decay"], p["turn_decay"])
+    new, _ = predict(pos, delta, np.full(2, 10.0), np.zeros(2), {**p, **tracker.motion}, rng)
+    along = new[..., 0].std(axis=1)  # heading 0: the step spread shows along x
+    assert abs(along[0] - np.hypot(0.5, 0.5)) < 0.1  # sigma_v and the 0.5 px jitter
+    assert abs(along[1] - np.hypot(5.0, 0.5)) < 0.3
+    with pytest.raises(Zf3dError, match="per_fish"):
+        params_with_defaults({"per_fish": {0: {"speed": 3}}})
