@@ -81,6 +81,8 @@ properties:
       max_gap_frames: {type: integer, minimum: 0, default: 15, description: Frames without a measurement after which a track is lost and may restart elsewhere.}
       sigma_isolated_px: {type: number, exclusiveMinimum: 0, default: 1.0, description: "2D position uncertainty of a fish alone in its blob, px."}
       sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 8.0, description: "2D position uncertainty of a fish sharing a blob, px."}
+      share_penalty_px: {type: number, minimum: 0, default: 10.0, description: "Extra cost of a second track taking an unlinked detection (one detection standing for merged fish), px."}
+      shadow_mm: {type: number, minimum: 0, default: 10.0, description: "A track left without a measurement this close to a measured one is a shadow and re-starts on a pairing nobody explains; with unlinked detections also the distance below which fish are interacting for relink, mm (0: off)."}
       smoother:
         type: object
         default: {}

@@ -15,7 +15,10 @@ keep separate particle-filter estimates). Identities live in 3D:
    (now and at the track's last frame) get ``isolated_continuity`` off their cost: 2D
    identities only swap in merges. A track's candidates are then triangulated by
    :func:`weighted_points`. A pairing that does not reproject consistently is rejected and
-   the track coasts.
+   the track coasts. An unlinked detection (external detections carry no 2D identity) may
+   explain several tracks, as one detection standing for merged fish (``shared``); a
+   track left next to another without a measurement of its own is a *shadow* and
+   re-starts on a pairing no track explains (``shadow_mm``).
 3. :func:`relink` re-decides identities across interactions offline (the 3D analogue of
    :func:`zf3d.stitch.stitch`), then :func:`fuse` smooths every track with
    :func:`zf3d.smooth.smooth_track`.
@@ -48,6 +51,8 @@ DEFAULTS = {
     "max_speed_mm_s": 200.0,
     "sigma_isolated_px": 1.0,
     "sigma_merged_px": 8.0,
+    "share_penalty_px": 10.0,
+    "shadow_mm": 10.0,
     "smoother": {
         "enabled": True,
         "measurement_sigma_mm": 1.0,
@@ -248,16 +253,55 @@ class _Kalman:
         self.P[k] = np.block([[R, np.zeros((3, 3))], [np.zeros((3, 3)), np.eye(3) * vel_sigma**2]])
 
 
-def _candidates(views: list[_View], fi: int, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (n_cams, n, 2) and merged flags (n_cams, n) of candidate columns (n, n_cams)."""
+def _candidates(
+    views: list[_View], fi: int, cand: np.ndarray, cap: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (n_cams, n, 2) and merged flags (n_cams, n) of candidate columns (n, n_cams).
+
+    A candidate is merged when its blob holds several fish, or when it may explain several
+    tracks (``cap`` > 1, per view and candidate).
+    """
     V, n = len(views), len(cand)
     pix = np.full((V, n, 2), np.nan)
     mer = np.zeros((V, n), bool)
     for v, vw in enumerate(views):
         has = cand[:, v] >= 0
         pix[v, has] = vw.xy[fi, cand[has, v]]
-        mer[v, has] = vw.merged[fi, cand[has, v]]
+        mer[v, has] = vw.merged[fi, cand[has, v]] | (cap[v][cand[has, v]] > 1)
     return pix, mer
+
+
+def _assign_shared(cost: np.ndarray, capacity: int, p: dict) -> np.ndarray:
+    """Tracks to candidates, each candidate taking up to ``capacity`` tracks.
+
+    Linear assignment on the candidate columns repeated ``capacity`` times; every repeat
+    beyond the first costs ``share_penalty_px`` more, so tracks share a candidate only
+    when no separate one fits nearly as well (one detection standing for merged fish).
+
+    Parameters
+    ----------
+    cost : ndarray, shape (n_tracks, n_cand)
+        px, ``_BIG`` outside the gate.
+    capacity : int
+    p : dict
+        ``share_penalty_px``.
+
+    Returns
+    -------
+    ndarray, shape (n_tracks,), int
+        Candidate per track, -1 for none.
+    """
+    n_t, n_c = cost.shape
+    out = np.full(n_t, -1)
+    if not n_t or not n_c:
+        return out
+    reps = [cost] + [
+        np.where(cost < _BIG, cost + p["share_penalty_px"], _BIG) for _ in range(capacity - 1)
+    ]
+    r, c = linear_sum_assignment(np.concatenate(reps, axis=1))
+    keep = np.concatenate(reps, axis=1)[r, c] < _BIG
+    out[r[keep]] = c[keep] % n_c
+    return out
 
 
 def link3d(
@@ -298,7 +342,8 @@ def link3d(
     DataFrame
         The accepted measurement per frame and 3D id: ``frame, id, x, y, z`` (mm),
         ``cov_xx ... cov_zz`` (mm^2), ``n_views`` (1 = a ray measurement), ``reproj_px``
-        (mean over the views used), ``id_<view>`` (2D id used in each view, -1 if none).
+        (mean over the views used), ``shared`` (one of its candidates explains another track
+        in that frame: merged fish), ``id_<view>`` (2D id used in each view, -1 if none).
     """
     p = with_defaults(params)
     names = group.names
@@ -312,13 +357,23 @@ def link3d(
     last_cand = np.full((n_fish, V), -1)
     rows: dict[str, list] = {k: [] for k in ("frame", "id", "z", "R", "reproj", "cand")}
 
+    stored: dict[int, int] = {}  # this frame's row per track
+
     def store(f, k, z, R, reproj, cand):
+        at = stored.get(k)
         for key, val in zip(rows, (f, k, z, R, reproj, cand), strict=True):
-            rows[key].append(val)
+            if at is None:
+                rows[key].append(val)
+            else:  # a shadow restarted elsewhere replaces its measurement
+                rows[key][at] = val
+        if at is None:
+            stored[k] = len(rows["frame"]) - 1
 
     for fi, f in enumerate(tqdm(frames, desc="link3d", unit="frame", leave=False)):
         active = np.flatnonzero((fi - last) <= p["max_gap_frames"])
-        used = [np.zeros(vw.xy.shape[1], bool) for vw in views]
+        stored.clear()
+        used = [np.zeros(vw.xy.shape[1], int) for vw in views]
+        cap = [np.ones(vw.xy.shape[1], int) for vw in views]  # tracks a candidate may explain
         if active.size:
             kf.predict(active)
             pred = kf.x[active, :3]
@@ -332,10 +387,14 @@ def link3d(
                 same = last_cand[active, v][:, None] == np.arange(len(cand))[None]
                 cost = d - p["continuity_bonus_px"] * (same & vw.linked)
                 cost = np.where(np.isfinite(d) & (d <= p["link_gate_px"]), cost, _BIG)
-                r, c = linear_sum_assignment(cost)
-                keep = cost[r, c] < _BIG
-                assign[r[keep], v] = c[keep]
-            pix, mer = _candidates(views, fi, assign)
+                assign[:, v] = _assign_shared(cost, 1 if vw.linked else active.size, p)
+            # An unlinked candidate taken by several tracks stands for fish merged into one
+            # detection: it may explain all of them, located only to sigma_merged_px.
+            for v, vw in enumerate(views):
+                if not vw.linked:
+                    cnt = np.bincount(assign[:, v][assign[:, v] >= 0], minlength=len(cap[v]))
+                    cap[v] = np.maximum(cnt, 1)
+            pix, mer = _candidates(views, fi, assign, cap)
             own_pts, own_cov, own_rep = weighted_points(group, pix, mer, p)
             # Hypotheses: each track's own projection-based pick, plus every cross-view
             # pairing by ray distance (:func:`associate`) of this frame's candidates. Tracks
@@ -356,7 +415,7 @@ def link3d(
                 if len(pairs)
                 else np.zeros((0, V), int)
             )
-            ppix, pmer = _candidates(views, fi, pair_cand)
+            ppix, pmer = _candidates(views, fi, pair_cand, cap)
             pair_pts, pair_cov, pair_rep = weighted_points(group, ppix, pmer, p)
             hyp_cand = np.concatenate([assign, pair_cand])
             hyp_pts = np.concatenate([own_pts, pair_pts])
@@ -384,15 +443,20 @@ def link3d(
             keep = cost[r, c] < _BIG
             order = np.argsort(cost[r[keep], c[keep]])
             updated = np.zeros(active.size, bool)
+            all_shared = np.zeros(active.size, bool)
             for a, h in zip(r[keep][order], c[keep][order], strict=True):
                 cand = hyp_cand[h]
-                if any(used[v][cand[v]] for v in np.flatnonzero(cand >= 0)):
-                    continue  # a better-fitting track already explains one of its candidates
+                vs = np.flatnonzero(cand >= 0)
+                if any(used[v][cand[v]] >= cap[v][cand[v]] for v in vs):
+                    continue  # better-fitting tracks already explain one of its candidates
+                # Every view shared (fish merged in all views): allowed, but the track
+                # counts as a shadow below, in case it is a duplicate of the other.
+                all_shared[a] = all(used[v][cand[v]] for v in vs)
                 k = active[a]
                 kf.update(k, hyp_pts[h], hyp_cov[h])
                 last[k], last_cand[k] = fi, cand
                 for v in np.flatnonzero(cand >= 0):
-                    used[v][cand[v]] = True
+                    used[v][cand[v]] += 1
                 updated[a] = True
                 store(
                     int(f), int(k), hyp_pts[h], hyp_cov[h], float(np.nanmean(hyp_rep[:, h])), cand
@@ -401,7 +465,7 @@ def link3d(
                 for a in np.flatnonzero(~updated):
                     k, tries = active[a], []
                     for v in np.flatnonzero(assign[a] >= 0):
-                        if used[v][assign[a, v]]:
+                        if used[v][assign[a, v]] >= cap[v][assign[a, v]]:
                             continue
                         z, R = _ray_measurement(
                             group.cameras[v], pix[v, a], mer[v, a], kf.x[k, :3], p
@@ -415,13 +479,27 @@ def link3d(
                         cand[v] = assign[a, v]
                         kf.update(k, z, R)
                         last[k], last_cand[k] = fi, cand
-                        used[v][cand[v]] = True
+                        used[v][cand[v]] += 1
+                        updated[a] = True
                         store(int(f), int(k), z, R, 0.0, cand)
-        # Lost (or not yet started) tracks take the pairings of the candidates left over.
+        # Lost (or not yet started) tracks take the pairings of the candidates left over, and
+        # so do shadows: tracks left without a measurement next to a track that got one
+        # (two tracks on one fish, alternating over its detections, while another fish
+        # goes untracked).
         lost = np.setdiff1d(np.arange(n_fish), active)
+        shadows = np.zeros(0, int)
+        done = np.zeros((0, 3))
+        if active.size and p["shadow_mm"] > 0:
+            own = updated & ~all_shared
+            maybe = ~own
+            if own.any() and maybe.any():
+                done = kf.x[active[own], :3]
+                near = np.linalg.norm(kf.x[active[maybe], None, :3] - done[None], axis=-1)
+                shadows = active[maybe][near.min(axis=1) < p["shadow_mm"]]
+        lost = np.union1d(lost, shadows)
         if lost.size:
             free = [
-                np.flatnonzero(~used[v] & np.isfinite(vw.xy[fi]).all(axis=1))
+                np.flatnonzero((used[v] == 0) & np.isfinite(vw.xy[fi]).all(axis=1))
                 for v, vw in enumerate(views)
             ]
             pairs = associate(
@@ -435,18 +513,25 @@ def link3d(
                     ],
                     axis=1,
                 )
-                pix, mer = _candidates(views, fi, cand)
+                pix, mer = _candidates(views, fi, cand, cap)
                 pts, cov, rep = weighted_points(group, pix, mer, p)
                 good = np.flatnonzero(
                     np.isfinite(pts).all(axis=1)
                     & (np.nan_to_num(rep, nan=0.0) <= p["reproj_gate_px"]).all(axis=0)
                 )
                 if good.size:
-                    # Lost tracks take the nearest new points (never-started ones: any).
+                    # Lost tracks take the nearest new points (never-started ones: any);
+                    # shadows only points away from every updated track (not duplicates).
                     lastpos = kf.x[lost, :3]
                     dist = np.linalg.norm(lastpos[:, None] - pts[good][None], axis=-1)
-                    r, c = linear_sum_assignment(np.where(np.isfinite(dist), dist, _BIG))
-                    for t, g in zip(lost[r], good[c], strict=True):
+                    dist = np.where(np.isfinite(dist), dist, 0.0)  # never started: any point
+                    if shadows.size:
+                        dup = np.linalg.norm(pts[good][:, None] - done[None], axis=-1)
+                        dup = dup.min(axis=1) < p["shadow_mm"]
+                        dist[np.isin(lost, shadows)[:, None] & dup[None]] = _BIG
+                    r, c = linear_sum_assignment(dist)
+                    keep = dist[r, c] < _BIG
+                    for t, g in zip(lost[r[keep]], good[c[keep]], strict=True):
                         kf.start(t, pts[g], cov[g], vel_sigma)
                         last[t], last_cand[t] = fi, cand[g]
                         store(int(f), int(t), pts[g], cov[g], float(np.nanmean(rep[:, g])), cand[g])
@@ -463,6 +548,13 @@ def link3d(
         out[name] = cov[:, i, j]
     out["n_views"] = (cand >= 0).sum(axis=1)
     out["reproj_px"] = rows["reproj"]
+    # A candidate that explains several tracks in one frame (a merged detection).
+    shared = np.zeros(len(out), bool)
+    for v in range(V):
+        key = pd.DataFrame({"f": rows["frame"], "c": cand[:, v]})
+        n = key.groupby(["f", "c"])["c"].transform("size").to_numpy()
+        shared |= (cand[:, v] >= 0) & (n > 1)
+    out["shared"] = shared
     for v, (name, vw) in enumerate(zip(names, views, strict=True)):
         out[f"id_{name}"] = np.where(cand[:, v] >= 0, vw.ids[np.maximum(cand[:, v], 0)], -1)
     return out.sort_values(["frame", "id"]).reset_index(drop=True)
@@ -476,7 +568,52 @@ def covariances(table: pd.DataFrame) -> np.ndarray:
     return cov
 
 
-def relink(linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]) -> pd.DataFrame:
+def _nearest_other(table: pd.DataFrame) -> np.ndarray:
+    """Per row, the 3D distance (mm) to the nearest other track in the same frame (inf if none)."""
+    out = np.full(len(table), np.inf)
+    xyz = table[["x", "y", "z"]].to_numpy(float)
+    order = np.argsort(table["frame"].to_numpy(), kind="stable")
+    frames = table["frame"].to_numpy()[order]
+    bounds = np.flatnonzero(np.diff(frames)) + 1
+    for idx in np.split(order, bounds):
+        if len(idx) > 1:
+            d = np.linalg.norm(xyz[idx, None] - xyz[None, idx], axis=-1)
+            np.fill_diagonal(d, np.inf)
+            out[idx] = d.min(axis=1)
+    return out
+
+
+def _gap_rows(linked: pd.DataFrame, max_gap: int) -> pd.DataFrame:
+    """Rows for the missing frames inside each id's gaps of at most ``max_gap`` frames.
+
+    Positions are linearly interpolated; ``n_views`` is 0 and ``_fill`` True.
+    """
+    parts = []
+    for fid, g in linked.sort_values("frame").groupby("id"):
+        f = g["frame"].to_numpy()
+        gap = np.diff(f)
+        for i in np.flatnonzero((gap > 1) & (gap <= max_gap + 1)):
+            fr = np.arange(f[i] + 1, f[i + 1])
+            w = ((fr - f[i]) / gap[i])[:, None]
+            a = g[["x", "y", "z"]].to_numpy(float)
+            xyz = (1 - w) * a[i] + w * a[i + 1]
+            parts.append(
+                pd.DataFrame(
+                    {"frame": fr, "id": fid, "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
+                )
+            )
+    if not parts:
+        return linked.iloc[:0]
+    out = pd.concat(parts, ignore_index=True)
+    return out.assign(n_views=0, shared=False, _fill=True)
+
+
+def relink(
+    linked: pd.DataFrame,
+    tracks: dict[str, pd.DataFrame],
+    near_mm: float = 10.0,
+    max_gap: int = 15,
+) -> pd.DataFrame:
     """Re-decide 3D identities across interactions, offline, with the motion on both sides.
 
     The 3D analogue of :func:`zf3d.stitch.stitch`: a 3D track's *tracklets* are its runs of
@@ -491,6 +628,13 @@ def relink(linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]) -> pd.DataFram
         Output of :func:`link3d` (``frame, id, x, y, z, ..., id_<view>``).
     tracks : dict of str to DataFrame
         The 2D tracks per view (``frame, id, n_in_blob``).
+    near_mm : float
+        With unlinked candidates (external detections, no 2D identity), a fish is alone
+        where its candidates are its own in two views and every other track is at least
+        this far, mm.
+    max_gap : int
+        With unlinked candidates, gaps of a track up to this many frames are bridged
+        when the fish stays away from the others.
 
     Returns
     -------
@@ -500,26 +644,39 @@ def relink(linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]) -> pd.DataFram
     """
     from zf3d.stitch import stitch
 
-    alone = np.zeros(len(linked), bool)
+    unlinked = [v for v, t in tracks.items() if not (t["id"] >= 0).all()]
+    linked = linked.assign(_fill=False)
+    if unlinked and "shared" in linked:
+        # Unlinked candidates (external detections) carry no 2D identity: a fish is alone
+        # where its candidates are its own and every other track is away. Short gaps (a
+        # dropped detection) are filled by interpolation, so they break a tracklet only
+        # where the fish was near another.
+        linked = pd.concat([linked, _gap_rows(linked, max_gap)], ignore_index=True)
+        linked = linked.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
+        alone = ~linked["shared"].fillna(False).to_numpy(bool)
+        alone &= _nearest_other(linked) >= near_mm
+    else:
+        alone = np.zeros(len(linked), bool)
     for v, t in tracks.items():
         col = f"id_{v}"
-        if col not in linked or "n_in_blob" not in t or not (t["id"] >= 0).all():
-            continue  # unlinked candidates (external detections) carry no 2D identity
+        if col not in linked or "n_in_blob" not in t or v in unlinked:
+            continue
         iso = t.loc[t["n_in_blob"] == 1, ["frame", "id"]].assign(_iso=True)
         m = linked[["frame", col]].merge(
             iso.rename(columns={"id": col}), on=["frame", col], how="left"
         )
         alone |= m["_iso"].fillna(False).to_numpy(bool)
     if not alone.any():
-        return linked
+        return linked.drop(columns="_fill")
     # (the top view's body length as an appearance term was tried: 3D IDF1 over the demo's
     # three tracker seeds 0.854 -> 0.830, so the link costs are motion only)
     df = linked.assign(n_in_blob=np.where(alone, 1, 2), coasting=False)
     df = df.assign(_row=np.arange(len(df)))
     out = stitch(df, None, dims=("x", "y", "z"), complete=False)  # logs the changed links
+    out = out[~out["_fill"].to_numpy(bool)]
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())
-    log.info("relink: %d of %d 3D rows changed identity", changed, len(df))
-    return out.drop(columns=["n_in_blob", "coasting", "_row"])
+    log.info("relink: %d of %d 3D rows changed identity", changed, int((~df["_fill"]).sum()))
+    return out.drop(columns=["n_in_blob", "coasting", "_row", "_fill"]).reset_index(drop=True)
 
 
 def fuse(
@@ -562,7 +719,7 @@ def fuse(
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
     linked = link3d(group, tracks, n_fish, fps, p)
     if p["relink"]:
-        linked = relink(linked, tracks)
+        linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"])
     out = []
     sm = p["smoother"]
     # One smoothing run per segment: a track lost for longer than max_gap_frames is not

@@ -105,9 +105,25 @@ def test_relink_undoes_a_3d_swap_across_an_interaction():
     id_a_late = int(late.iloc[np.argmin(np.abs(late.x - a[35, 0]))]["id"])
     id_a_early = int(early.iloc[np.argmin(np.abs(early.x - a[5, 0]))]["id"])
     assert id_a_late == id_a_early  # the swap is undone
-    # without isolated rows (external detections: no 2D identity) nothing changes
+    # external detections (no 2D identity): without link3d's ``shared`` flags nothing
+    # changes; with them, a fish is alone where it is 10 mm from the other, and the swap
+    # is undone as well
     unlinked = {v: g.assign(id=-1) for v, g in tracks.items()}
     pd.testing.assert_frame_equal(relink(linked, unlinked), linked)
+    out = relink(linked.assign(shared=merge[linked["frame"]]), unlinked, near_mm=10.0)
+    late, early = out[out.frame == 35], out[out.frame == 5]
+    assert int(late.iloc[np.argmin(np.abs(late.x - a[35, 0]))]["id"]) == int(
+        early.iloc[np.argmin(np.abs(early.x - a[5, 0]))]["id"]
+    )
+    # a dropped detection away from the other fish: the filled gap row is not returned,
+    # and the decision is the same
+    gap = linked[~((linked["frame"] == 8) & (linked["id"] == 0))]
+    out = relink(gap.assign(shared=merge[gap["frame"]]), unlinked, near_mm=10.0)
+    assert len(out) == len(gap) and (out.frame == 8).sum() == 1
+    late, early = out[out.frame == 35], out[out.frame == 5]
+    assert int(late.iloc[np.argmin(np.abs(late.x - a[35, 0]))]["id"]) == int(
+        early.iloc[np.argmin(np.abs(early.x - a[5, 0]))]["id"]
+    )
 
 
 def test_relabel_2d_gives_the_views_the_3d_identities():
@@ -130,3 +146,77 @@ def test_relabel_2d_gives_the_views_the_3d_identities():
     assert list(out.columns[:3]) == ["frame", "id", "id2d"] and len(out) == len(t2)
     with pytest.raises(Zf3dError, match="id_front"):
         relabel_2d(t2, fused, "front")
+
+
+def test_assign_shared_lets_tracks_share_a_candidate_only_when_nothing_else_fits():
+    from zf3d.fuse3d import _BIG, _assign_shared
+
+    p = {"share_penalty_px": 10.0}
+    # two tracks, one candidate in reach of both: both take it
+    cost = np.array([[3.0, _BIG], [4.0, _BIG]])
+    assert _assign_shared(cost, 2, p).tolist() == [0, 0]
+    # a second candidate 6 px farther than the shared one: cheaper than sharing
+    cost = np.array([[3.0, _BIG], [4.0, 10.0]])
+    assert _assign_shared(cost, 2, p).tolist() == [0, 1]
+    # capacity 1 (2D tracks with identities): never shared
+    cost = np.array([[3.0, _BIG], [4.0, _BIG]])
+    assert sorted(_assign_shared(cost, 1, p).tolist()) == [-1, 0]
+
+
+def _points_to_detections(group, paths, hide=None):
+    """Unlinked detections (id -1) per view from 3D paths {fish: (n_frames, 3)}.
+
+    ``hide``: {(view, fish): frames} to drop, {(view, "merge"): frames} to merge all fish
+    into one detection at their mean.
+    """
+    hide = hide or {}
+    out = {}
+    for v in group.names:
+        rows = []
+        px = {i: group[v].project(P) for i, P in paths.items()}
+        for f in range(len(next(iter(px.values())))):
+            pts = [px[i][f] for i in px if f not in hide.get((v, i), ())]
+            if f in hide.get((v, "merge"), ()):
+                pts = [np.mean(pts, axis=0)]
+            rows += [{"frame": f, "id": -1, "x": q[0], "y": q[1]} for q in pts]
+        out[v] = pd.DataFrame(rows)
+    return out
+
+
+def test_one_detection_standing_for_two_fish_measures_both(stereo_group):
+    t = np.arange(80, dtype=float)
+    a = np.stack([-40 + 1.0 * t, 0.0 * t, 560 + 0 * t], axis=1)
+    b = np.stack([40 - 1.0 * t, 0.0 * t + 8.0, 575 + 0 * t], axis=1)
+    paths = {0: a, 1: b}
+    # the fish meet at frame 40; in the top view they are one detection for 20 frames
+    merged = range(30, 50)
+    det = _points_to_detections(stereo_group, paths, {("top", "merge"): merged})
+    gt = pd.concat(
+        [pd.DataFrame({"frame": t.astype(int), "id": i, "x": P[:, 0], "y": P[:, 1], "z": P[:, 2]})
+         for i, P in paths.items()]
+    )  # fmt: skip
+    linked = link3d(stereo_group, det, n_fish=2, fps=30.0)
+    inside = linked[linked["frame"].isin(merged)]
+    assert inside.groupby("frame")["id"].nunique().min() == 2  # nobody coasts
+    assert inside["shared"].all() and not linked[linked["frame"] < 25]["shared"].any()
+    m = evaluate(fuse(stereo_group, det, n_fish=2, fps=30.0), gt, threshold=5.0)
+    assert m["num_switches"] == 0 and m["mota"] > 0.97
+
+
+def test_a_shadow_track_leaves_its_neighbour_for_the_untracked_fish(stereo_group):
+    t = np.arange(70, dtype=float)
+    a = np.stack([0.0 * t, 0.0 * t, 560 + 0 * t], axis=1)  # fish a stays put
+    # fish b swims up to a, is hidden (no detection anywhere) from frame 20 to 34 while it
+    # turns away, and reappears 30 mm away: its track, left on a, must find it again
+    bx = np.where(t < 20, 25 - 1.0 * t, 5 + 2.0 * (t - 20))
+    b = np.stack([bx, 0.0 * t + 2.0, 560 + 0 * t], axis=1)
+    paths = {0: a, 1: b}
+    hidden = range(20, 35)
+    det = _points_to_detections(stereo_group, paths, {("top", 1): hidden, ("front", 1): hidden})
+    for shadow, ok in ((10.0, True), (0.0, False)):
+        linked = link3d(stereo_group, det, n_fish=2, fps=30.0, params={"shadow_mm": shadow})
+        late = linked[linked["frame"] >= 45]
+        d_b = np.linalg.norm(late[["x", "y", "z"]].to_numpy()[:, None] - b[late["frame"]][:, None],
+                             axis=-1).min(axis=1)  # fmt: skip
+        found = late.loc[d_b < 3.0, "frame"].nunique() == late["frame"].nunique()
+        assert found == ok, f"shadow_mm={shadow}"
