@@ -210,6 +210,8 @@ def _detect_checkerboard(gray: np.ndarray, board: dict):
         if not ok or corners is None:
             return None
     pts = np.asarray(corners, dtype=np.float64).reshape(size[1], size[0], 2)
+    if not _alternates(gray, pts):
+        return None  # a grid laid across the squares (a wrong rows x cols can give one)
     # Sub-pixel window (half side) a third of the smallest corner spacing, 2..15 px.
     spacing = min(
         np.linalg.norm(np.diff(pts, axis=1), axis=2).min(),
@@ -222,6 +224,56 @@ def _detect_checkerboard(gray: np.ndarray, board: dict):
     )
     pts = np.asarray(refined, dtype=np.float64).reshape(-1, 2)
     return pts, np.arange(len(pts))
+
+
+def _alternates(gray: np.ndarray, pts: np.ndarray, min_agree: float = 0.9) -> bool:
+    """Whether the squares around the detected corners alternate dark / light.
+
+    ``findChessboardCornersSB`` can report a grid of the requested size on an oblique
+    board of another size, taking the board's outer edge for a row of inner corners. On a
+    real detection every cell between four neighbouring corners is a square, dark and
+    light in checkerboard order, and so is the ring of cells just outside the inner
+    corners (the board's outer squares); on such a false one, one side of that ring is
+    the white margin.
+
+    Parameters
+    ----------
+    gray : ndarray, shape (h, w)
+    pts : ndarray, shape (rows, cols, 2)
+        Detected corners, px.
+    min_agree : float
+        Fraction of the inner cells, and of each side of the outer ring, that must follow
+        the checkerboard order (cells outside the image are not counted).
+    """
+    # one more row and column of corners on every side, extrapolated
+    ext = np.concatenate([2 * pts[:1] - pts[1:2], pts, 2 * pts[-1:] - pts[-2:-1]], axis=0)
+    ext = np.concatenate([2 * ext[:, :1] - ext[:, 1:2], ext, 2 * ext[:, -1:] - ext[:, -2:-1]], 1)
+    centre = 0.25 * (ext[:-1, :-1] + ext[1:, :-1] + ext[:-1, 1:] + ext[1:, 1:])
+    size = np.linalg.norm(ext[1:, 1:] - ext[:-1, :-1], axis=-1)
+    h, w = gray.shape[:2]
+    val = np.full(centre.shape[:2], np.nan)
+    for (i, j), r in np.ndenumerate(np.maximum(1, (0.125 * size).astype(int))):
+        x0, y0 = np.round(centre[i, j]).astype(int)
+        if r <= x0 < w - r and r <= y0 < h - r:
+            val[i, j] = gray[y0 - r : y0 + r + 1, x0 - r : x0 + r + 1].mean()
+    known = np.isfinite(val)
+    parity = (np.add.outer(np.arange(val.shape[0]), np.arange(val.shape[1])) % 2).astype(bool)
+    dark = val < np.median(val[1:-1, 1:-1])
+    inner = (dark == parity)[1:-1, 1:-1]
+    if inner.mean() < 0.5:  # the other colour order
+        parity, inner = ~parity, ~inner
+    if inner.mean() < min_agree:
+        return False
+    # Outer cells: lenient thresholds (extrapolated cells straddle the board's edge in
+    # perspective), but a dark square must not be as light as the light ones.
+    lo = np.median(val[1:-1, 1:-1][parity[1:-1, 1:-1]])
+    hi = np.median(val[1:-1, 1:-1][~parity[1:-1, 1:-1]])
+    ok = np.where(parity, val < lo + 0.75 * (hi - lo), val > lo + 0.25 * (hi - lo))
+    for side in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
+        k = known[side]
+        if k.sum() >= 3 and np.mean(ok[side][k]) < min_agree - 0.15:
+            return False
+    return True
 
 
 def _detect_charuco(gray: np.ndarray, board: dict):

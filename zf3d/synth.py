@@ -59,6 +59,7 @@ TANK_MM = (290.0, 290.0, 150.0)
 
 BOARD = {"type": "checkerboard", "cols": 9, "rows": 6, "square_mm": 20}
 """Calibration board: 9 x 6 inner corners (10 x 7 squares) of 20 mm."""
+BOARD_SUPERSAMPLING = 4  # samples per pixel and axis of the rendered board images
 
 N_SPINE = 20
 """Spine points per fish."""
@@ -547,7 +548,11 @@ def render_board(
     grid: np.ndarray,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Render a checkerboard exactly (ray casting through the lens model, 2x2 supersampled).
+    """Render a checkerboard exactly (ray casting through the lens model, supersampled).
+
+    Each pixel is the mean of ``BOARD_SUPERSAMPLING**2`` samples: with 2 x 2 the aliased
+    edges shifted the detected corners enough to cost the synthetic calibration about
+    1 mm of camera position.
 
     Parameters
     ----------
@@ -556,8 +561,9 @@ def render_board(
         Board-to-world rotation.
     o_w : ndarray, shape (3,)
         World position of the first inner corner, mm.
-    grid : ndarray, shape (2h, 2w, 2)
-        Normalised coordinates of the supersampled pixel grid (:func:`_normalised_grid`).
+    grid : ndarray, shape (s * h, s * w, 2)
+        Normalised coordinates of the ``s``-times supersampled pixel grid
+        (:func:`_normalised_grid`).
     rng : numpy.random.Generator
         Pixel noise.
 
@@ -566,6 +572,16 @@ def render_board(
     ndarray, shape (h, w), uint8
     """
     w, h = cam.image_size
+    ss = grid.shape[0] // h
+    full = np.full((h, w), 120.0, np.float32)
+    # Ray-cast only the board's bounding box in the image; the rest is background.
+    edge = cam.project(_board_outline() @ R_w.T + o_w)
+    if np.isfinite(edge).all():
+        x0, y0 = np.clip(np.floor(edge.min(axis=0)).astype(int) - 2, 0, None)
+        x1, y1 = np.minimum(np.ceil(edge.max(axis=0)).astype(int) + 3, [w, h])
+    else:
+        x0, y0, x1, y1 = 0, 0, w, h
+    grid = grid[y0 * ss : y1 * ss, x0 * ss : x1 * ss]
     Rb = cam.R @ R_w  # board -> camera
     tb = cam.R @ o_w + cam.t
     nrm = Rb[:, 2]
@@ -587,8 +603,8 @@ def render_board(
     img = np.full(s.shape, 120.0, np.float32)
     img[on_board] = 215.0
     img[black] = 35.0
-    img = img.reshape(h, 2, w, 2).mean(axis=(1, 3))
-    img = cv2.GaussianBlur(img, (0, 0), 0.5)
+    full[y0:y1, x0:x1] = img.reshape(y1 - y0, ss, x1 - x0, ss).mean(axis=(1, 3))
+    img = cv2.GaussianBlur(full, (0, 0), 0.5)
     img += 2.0 * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
@@ -768,7 +784,7 @@ def _write_all(
     # Calibration boards.
     if n_boards:
         log.info("rendering %d calibration boards per view", n_boards)
-        grids = {cam.name: _normalised_grid(cam, 2) for cam in group.cameras}
+        grids = {cam.name: _normalised_grid(cam, BOARD_SUPERSAMPLING) for cam in group.cameras}
         for v in views:
             (root / "calib" / v).mkdir(parents=True)
         stereo = len(views) > 1

@@ -200,21 +200,23 @@ def _synth_errors(res, gt):
     )
     est, true = res.group["front"], gt["front"]
     t_err = float(np.linalg.norm(est.t - true.t))
+    c_err = float(np.linalg.norm(est.center - true.center))
     r_err = _rot_deg(est.R @ true.R.T)
-    return k_err, t_err, r_err
+    return k_err, t_err, c_err, r_err
 
 
 def test_synthetic_recovers_cameras(synth_result):
     res, gt, _ = synth_result
     assert res.group.names == ["top", "front"]
     assert res.extra["stereo"]["rms_px"] < 0.3
-    k_err, t_err, r_err = _synth_errors(res, gt)
-    # Measured (seed 0, 12 shared + 12 single-view boards, ~900 mm baseline): K 0.5 %,
-    # front pose 2.1 mm / 0.19 deg. With the true intrinsics the poses are within 0.12 mm /
-    # 0.013 deg, so what remains is the principal-point uncertainty of this small board set
-    # (seeds 2, 3: 0.9-1.2 mm; 16 boards: 0.4-1.7 mm; examples/demo: 0.47 mm / 0.05 deg).
-    # Issue 3 asks for 1 mm / 0.2 deg.
-    assert k_err < 0.01 and t_err < 2.5 and r_err < 0.25
+    k_err, t_err, c_err, r_err = _synth_errors(res, gt)
+    # Issue 3: K within 1 %, the relative pose within 1 mm and 0.2 deg. Measured with 12
+    # shared + 12 single-view boards per camera (seeds 0-3): K 0.02-0.07 %, translation
+    # 0.17-0.55 mm, camera centre 0.26-0.65 mm, rotation 0.02-0.07 deg. (Boards rendered
+    # 2 x 2 supersampled gave up to 2.2 mm: aliased edges bias the corners.)
+    assert k_err < 0.01
+    assert t_err < 1.0 and c_err < 1.0
+    assert r_err < 0.2
 
 
 # -- bad input --------------------------------------------------------------------------------
@@ -260,6 +262,24 @@ def _copy_calib(src: Path, root: Path, views, select=lambda view, f: True) -> No
         for f in sorted((src / "calib" / v).glob("*.png")):
             if select(v, f):
                 (root / "calib" / v / f.name).symlink_to(f)
+
+
+def test_alternation_check_rejects_a_grid_laid_across_the_squares(synth_result):
+    from zf3d.calibrate import _alternates
+
+    _, _, src = synth_result
+    gray = cv2.imread(str(src / "calib" / "top" / "board_00.png"), cv2.IMREAD_GRAYSCALE)
+    ok, c = cv2.findChessboardCornersSB(gray, (9, 6), flags=cv2.CALIB_CB_EXHAUSTIVE)
+    assert ok
+    pts = c.reshape(6, 9, 2).astype(float)
+    assert _alternates(gray, pts)
+    # the same grid moved by half a square: cells centred on the corners, no alternation
+    half = 0.5 * (pts[1:, 1:] - pts[:-1, :-1]).mean(axis=(0, 1))
+    assert not _alternates(gray, pts + half)
+    # one column dropped and the board's outer edge taken for it (what
+    # findChessboardCornersSB returns for a 10 x 6 request on some oblique views)
+    edge = 2 * pts[:, -1:] - pts[:, -2:-1]
+    assert not _alternates(gray, np.concatenate([pts[:, 1:], edge], axis=1))
 
 
 def test_board_spec_mismatch(synth_result, tmp_path):
