@@ -32,6 +32,19 @@ properties:
         minimum: 3
         default: 40
         description: At most this many board images per view are used (evenly spaced).
+      fix_k3:
+        type: boolean
+        default: true
+        description: Keep the radial coefficient k3 at 0 (standard model; most lenses need only k1, k2).
+      refine_intrinsics:
+        type: boolean
+        default: true
+        description: Refine focal lengths, principal points and distortion in the joint bundle adjustment.
+      distortion:
+        type: string
+        enum: [standard, rational]
+        default: standard
+        description: "Lens model: standard (k1 k2 p1 p2 k3) or rational (adds k4 k5 k6, OpenCV CALIB_RATIONAL_MODEL, for wide-angle lenses)."
   track2d:
     type: object
     default: {}

@@ -42,7 +42,14 @@ from zf3d.io.video import FrameSource
 
 log = logging.getLogger(__name__)
 
-DEFAULTS = {"max_image_rms_px": 1.0, "max_images": 40, "fix_k3": True, "refine_intrinsics": True}
+DEFAULTS = {
+    "max_image_rms_px": 1.0,
+    "max_images": 40,
+    "fix_k3": True,
+    "refine_intrinsics": True,
+    "distortion": "standard",
+}
+DISTORTION_MODELS = ("standard", "rational")  # k1 k2 p1 p2 k3; + k4 k5 k6 (wide-angle lenses)
 MIN_IMAGES = 3
 MAX_DENSE_PARAMS = 1500  # bundle adjustment: dense exact solver up to this many unknowns
 MIN_CHARUCO_CORNERS = 6
@@ -389,7 +396,9 @@ def _calibrate_intrinsics(
         obj = [d.obj.astype(np.float32) for d in ds]
         img = [d.img.astype(np.float32).reshape(-1, 1, 2) for d in ds]
         rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None, flags=flags)
-        cam = Camera(view, K, dist.ravel(), image_size=size)
+        # OpenCV pads to 14 coefficients; keep those of the model (5, or 8 when rational)
+        n_dist = 8 if flags & cv2.CALIB_RATIONAL_MODEL else 5
+        cam = Camera(view, K, dist.ravel()[:n_dist], image_size=size)
         per = [
             _rms(_project(d.obj, r, t, cam), d.img)
             for d, r, t in zip(ds, rvecs, tvecs, strict=True)
@@ -773,7 +782,9 @@ def calibrate(exp, params: dict | None = None) -> CalibrationResult:
         ``exp.board()``.
     params : dict
         The ``calibrate`` section of the workflow config: ``max_image_rms_px`` (px,
-        default 1.0) and ``max_images`` (per view, default 40).
+        default 1.0), ``max_images`` (per view, default 40), ``fix_k3`` (default True),
+        ``refine_intrinsics`` (in the bundle adjustment, default True) and ``distortion``
+        (``standard``: k1 k2 p1 p2 k3; ``rational``: also k4 k5 k6, for wide-angle lenses).
 
     Returns
     -------
@@ -789,7 +800,14 @@ def calibrate(exp, params: dict | None = None) -> CalibrationResult:
     params = {**DEFAULTS, **(params or {})}
     max_images = int(params["max_images"])
     max_rms = float(params["max_image_rms_px"])
-    fix_k3 = bool(params["fix_k3"])
+    if params["distortion"] not in DISTORTION_MODELS:
+        raise Zf3dError(
+            f"calibrate.distortion = {params['distortion']!r}: use one of "
+            f"{', '.join(DISTORTION_MODELS)}"
+        )
+    rational = params["distortion"] == "rational"
+    fix_k3 = bool(params["fix_k3"]) and not rational  # the rational model needs k3
+    flags = cv2.CALIB_RATIONAL_MODEL if rational else (cv2.CALIB_FIX_K3 if fix_k3 else 0)
     board = exp.board()
     kind = _board_type(board)
     checker = kind == "checkerboard"
@@ -833,7 +851,7 @@ def calibrate(exp, params: dict | None = None) -> CalibrationResult:
             )
         corners[view] = np.concatenate([d.img for d in found])
         cams[view], dets[view], infos[view] = _calibrate_intrinsics(
-            view, found, size, max_rms, rows, cv2.CALIB_FIX_K3 if fix_k3 else 0
+            view, found, size, max_rms, rows, flags
         )
 
     extra: dict = {"cameras": infos, "board": dict(board)}
@@ -846,7 +864,10 @@ def calibrate(exp, params: dict | None = None) -> CalibrationResult:
             order,
             dets,
             checker,
-            refine_intrinsics=bool(params["refine_intrinsics"]),
+            # The rational model's numerator and denominator trade off freely: refining
+            # its intrinsics jointly diverged (fx 900 -> 829 px on the synthetic set), so
+            # it keeps the per-camera intrinsics and the poses alone are refined.
+            refine_intrinsics=bool(params["refine_intrinsics"]) and not rational,
             fix_k3=fix_k3,
         )
         for v in views:

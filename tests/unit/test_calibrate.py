@@ -264,6 +264,23 @@ def _copy_calib(src: Path, root: Path, views, select=lambda view, f: True) -> No
                 (root / "calib" / v / f.name).symlink_to(f)
 
 
+def test_rational_model_on_request(synth_result):
+    _, gt, src = synth_result
+    res = calibrate(load_experiment(src), {"distortion": "rational"})
+    for v in ("top", "front"):
+        assert len(res.group[v].dist) == 8  # k1 k2 p1 p2 k3 k4 k5 k6
+        assert res.extra["cameras"][v]["rms_px"] < 0.1
+        # the extra terms trade off against k1..k3: compare the lens, not the coefficients
+        px = np.stack(np.meshgrid(np.linspace(20, 620, 7), np.linspace(20, 490, 6)), -1)
+        px = px.reshape(-1, 2)
+        o, d = res.group[v].rays(px)
+        o_t, d_t = gt[v].rays(px)
+        ang = np.degrees(np.arccos(np.clip(np.sum(d * d_t, axis=1), -1, 1)))
+        assert ang.max() < 0.1  # deg, over the whole image
+    with pytest.raises(Zf3dError, match="calibrate.distortion = 'fisheye'"):
+        calibrate(load_experiment(src), {"distortion": "fisheye"})
+
+
 def test_alternation_check_rejects_a_grid_laid_across_the_squares(synth_result):
     from zf3d.calibrate import _alternates
 
