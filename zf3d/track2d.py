@@ -744,11 +744,12 @@ def joint_weights(
     w = np.full((m, n_part), 1.0 / n_part)
     d2 = np.radians(2.0 * delta)
     cos2, sin2 = np.cos(d2), np.sin(d2)
+    powers = overlap ** np.arange(m, dtype=np.float64)  # overlap ** c by lookup, not pow
     for _ in range(max(1, rounds)):
         for i in range(m):
             others = np.arange(m) != i
             cover = ellipse_cover(pts[i], c[others], major[others], minor[others], ax[others])
-            val = np.where(on_blob[i], overlap ** cover.astype(np.float64), -outside)
+            val = np.where(on_blob[i], powers[cover], -outside)
             s = sharpness * val.mean(axis=-1)
             wi = np.exp(s - s.max())
             wi /= wi.sum()
