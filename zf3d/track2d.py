@@ -683,12 +683,27 @@ def ellipse_cover(
     ndarray, shape ``pts.shape[:-1]``, int
     """
     count = np.zeros(pts.shape[:-1], dtype=np.int64)
+    if not len(centres):
+        return count
+    x = pts[..., 0].astype(np.float64)  # contiguous copies; the arithmetic is float64
+    y = pts[..., 1].astype(np.float64)
+    dx, dy, u, v = (np.empty_like(x) for _ in range(4))
     for c, a, b, ang in zip(centres, major, minor, angle_deg, strict=True):
         th = np.radians(ang)
-        dx, dy = pts[..., 0] - c[0], pts[..., 1] - c[1]
-        u = (np.cos(th) * dx + np.sin(th) * dy) / max(0.5 * a, 1.0)
-        v = (-np.sin(th) * dx + np.cos(th) * dy) / max(0.5 * b, 1.0)
-        count += u * u + v * v <= 1.0
+        cos, sin = np.cos(th), np.sin(th)
+        np.subtract(x, c[0], out=dx)
+        np.subtract(y, c[1], out=dy)
+        # u = (cos dx + sin dy) / (a / 2), v = (-sin dx + cos dy) / (b / 2), in buffers
+        np.multiply(dx, cos, out=u)
+        u += np.multiply(dy, sin, out=v)
+        u /= max(0.5 * a, 1.0)
+        np.multiply(dx, -sin, out=v)
+        v += np.multiply(dy, cos, out=dx)
+        v /= max(0.5 * b, 1.0)
+        u *= u
+        v *= v
+        u += v
+        count += u <= 1.0
     return count
 
 
