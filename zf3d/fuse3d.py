@@ -63,6 +63,7 @@ DEFAULTS = {
     },
 }
 _BIG = 1e6
+MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
 SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
 COV_ENTRIES = {
     "cov_xx": (0, 0),
@@ -387,7 +388,8 @@ def link3d(
                 same = last_cand[active, v][:, None] == np.arange(len(cand))[None]
                 cost = d - p["continuity_bonus_px"] * (same & vw.linked)
                 cost = np.where(np.isfinite(d) & (d <= p["link_gate_px"]), cost, _BIG)
-                assign[:, v] = _assign_shared(cost, 1 if vw.linked else active.size, p)
+                cap_v = 1 if vw.linked else min(active.size, MAX_SHARE)
+                assign[:, v] = _assign_shared(cost, cap_v, p)
             # An unlinked candidate taken by several tracks stands for fish merged into one
             # detection: it may explain all of them, located only to sigma_merged_px.
             for v, vw in enumerate(views):
