@@ -411,21 +411,25 @@ def ellipse_points(
     return out
 
 
-def pad_labels(labels: np.ndarray) -> np.ndarray:
+def pad_labels(labels: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """A label image with a one-pixel border of background, for :func:`lookup_padded`.
 
     Parameters
     ----------
     labels : ndarray, shape (h, w), int
+    out : ndarray, shape (h + 2, w + 2), int32, optional
+        A buffer from an earlier call (its border is still 0): only the interior is
+        written, which saves zeroing a frame-sized array per frame.
 
     Returns
     -------
     ndarray, shape (h + 2, w + 2), int32
     """
     h, w = labels.shape
-    padded = np.zeros((h + 2, w + 2), dtype=np.int32)
-    padded[1:-1, 1:-1] = labels
-    return padded
+    if out is None or out.shape != (h + 2, w + 2) or out.dtype != np.int32:
+        out = np.zeros((h + 2, w + 2), dtype=np.int32)
+    out[1:-1, 1:-1] = labels
+    return out
 
 
 def lookup_padded(padded: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -824,6 +828,7 @@ class ParticleTracker:
         self.rng = rng
         self.n_part = int(self.p["particles"])
         self.unit = unit_disc_points(N_POINTS)
+        self._padded: np.ndarray | None = None  # label image buffer, reused
         # motion parameters per fish: the pooled values, overridden by per_fish entries
         self.motion = {k: np.full(self.n, float(self.p[k])) for k in MOTION_PARAM_KEYS}
         for fid, d in self.p["per_fish"].items():
@@ -949,7 +954,7 @@ class ParticleTracker:
 
         # ---- score particles against blobs, assign fish to blobs
         pts = ellipse_points(self.pos, self.a[:, None], self.b[:, None], self.delta, self.unit)
-        padded = pad_labels(labels)  # once per frame
+        padded = self._padded = pad_labels(labels, self._padded)  # once per frame
         plab = lookup_padded(padded, pts)  # (n, P, m)
         assigned = np.full(n, -1, dtype=np.int64)
         if K:
