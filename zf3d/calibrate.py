@@ -218,7 +218,14 @@ def _detect_checkerboard(gray: np.ndarray, board: dict):
             return None
     pts = np.asarray(corners, dtype=np.float64).reshape(size[1], size[0], 2)
     if not _alternates(gray, pts):
-        return None  # a grid laid across the squares (a wrong rows x cols can give one)
+        # a grid laid across the squares: a wrong rows x cols can give one
+        log.info(
+            "a %dx%d grid was found whose squares do not alternate dark / light; ignored "
+            "(check the board's cols / rows)",
+            size[0],
+            size[1],
+        )
+        return None
     # Sub-pixel window (half side) a third of the smallest corner spacing, 2..15 px.
     spacing = min(
         np.linalg.norm(np.diff(pts, axis=1), axis=2).min(),
