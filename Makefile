@@ -5,12 +5,13 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 SYSLIBS := libusb-1.0-0 libvulkan1 mesa-vulkan-drivers
-TESTLIBS := chromium
+TESTLIBS := chromium slurm-wlm munge
 DEMO    := examples/demo
 
 .PHONY: demo test lint clean-demo syslibs testlibs
 
-# Debian packages the Python wheels need (SYSLIBS) and the report test's browser (TESTLIBS)
+# Debian packages the Python wheels need (SYSLIBS); for the tests (TESTLIBS): the report
+# test's browser and the single-node SLURM cluster of tests/integration/test_slurm.py
 syslibs testlibs: PKGS = $(if $(filter testlibs,$@),$(TESTLIBS),$(SYSLIBS))
 syslibs testlibs:
 	@missing=""; for p in $(PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
