@@ -22,6 +22,7 @@ wildcard_constraints:
     view=r"[A-Za-z0-9_-]+",
 
 
+include: "workflow/rules/check.smk"
 include: "workflow/rules/calibrate.smk"
 include: "workflow/rules/track2d.smk"
 include: "workflow/rules/fuse3d.smk"

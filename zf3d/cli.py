@@ -23,6 +23,7 @@ from zf3d import __version__
 from zf3d.errors import Zf3dError
 
 log = logging.getLogger("zf3d")
+FPS_TOLERANCE = 0.001  # relative: container rates of one camera model agree closer than this
 
 
 # -- helpers --------------------------------------------------------------------------------
@@ -70,23 +71,59 @@ def _fps(exp, sources) -> float:
     )
 
 
-def _check_frame_counts(exp) -> None:
+def _check_views(exp) -> None:
+    """The videos of a stereo experiment must be synchronised: same frame count and rate."""
     from zf3d.io.video import FrameSource
 
-    counts = {}
-    for v in exp.views:
-        p = exp.video(v)
-        if p is not None:
-            counts[v] = (FrameSource(p).n_frames, p)
-    if len({c for c, _ in counts.values()}) > 1:
-        desc = ", ".join(f"{p.name}: {c}" for c, p in counts.values())
+    srcs = {v: FrameSource(exp.video(v)) for v in exp.views if exp.video(v) is not None}
+    if len(srcs) < 2:
+        return
+    if len({s.n_frames for s in srcs.values()}) > 1:
+        desc = ", ".join(f"{s.path.name}: {s.n_frames}" for s in srcs.values())
         raise Zf3dError(
             f"{exp.root / 'videos'}: views have different frame counts ({desc}); "
             "the views of an experiment must be synchronised recordings of equal length"
         )
+    rates = [s.fps for s in srcs.values() if s.fps]
+    if rates and max(rates) > min(rates) * (1 + FPS_TOLERANCE):
+        desc = ", ".join(f"{s.path.name}: {s.fps:g}" for s in srcs.values() if s.fps)
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: views have different frame rates ({desc} frames/s); "
+            "record the views at one frame rate, or resample one, e.g. ffmpeg -i IN -r 30 OUT"
+        )
 
 
 # -- subcommands ----------------------------------------------------------------------------
+def cmd_check(a) -> None:
+    from zf3d.io.experiment import load_experiment
+    from zf3d.io.tables import atomic_path
+    from zf3d.io.video import FrameSource
+
+    exp = load_experiment(a.experiment)
+    _check_views(exp)
+    views = {}
+    for v in exp.views:
+        path = exp.video(v)
+        if path is None:
+            views[v] = {"detections": str(exp.detections(v))}
+            continue
+        src = FrameSource(path)
+        views[v] = {"video": str(path), "frames": src.n_frames, "fps": src.fps,
+                    "size_px": list(src.size)}  # fmt: skip
+    given = (exp.root / "calibration.yaml").is_file()
+    summary = {
+        "experiment": str(exp.root),
+        "fish": exp.fish,
+        "stereo": exp.stereo,
+        "views": views,
+        "calibration": "given" if given else "boards" if exp.has_calibration_images else "none",
+    }
+    log.info("%s: %d fish, views %s: looks fine", exp.root, exp.fish, ", ".join(exp.views))
+    if a.out:
+        with atomic_path(a.out) as tmp:
+            tmp.write_text(yaml.safe_dump(summary, sort_keys=False))
+
+
 def cmd_synth(a) -> None:
     from zf3d.synth import make_experiment
 
@@ -220,13 +257,18 @@ def cmd_track2d(a) -> None:
             out,
         )
         return
-    _check_frame_counts(exp)
+    _check_views(exp)
     src = FrameSource(path)
     t0 = time.perf_counter()
     params = _params(a.params)
     if a.workers is not None:
         params["workers"] = a.workers
-    tracks = track2d.track_source(src, exp.fish, params)
+    try:
+        tracks = track2d.track_source(src, exp.fish, params)
+    except Zf3dError as err:
+        if str(err).startswith(str(path)):
+            raise
+        raise Zf3dError(f"{path}: {err}") from err
     dt = time.perf_counter() - t0
     write_table(tracks, out)
     log.info(
@@ -342,7 +384,8 @@ def cmd_fuse3d(a) -> None:
         "fps": fps,
         "fish": exp.fish,
         "views": exp.views,
-        "calibration": str(calib_path),
+        # relative to the meta file: results stay byte-identical wherever they are written
+        "calibration": os.path.relpath(calib_path, out),
     }
     with atomic_path(out / "tracks3d.meta.yaml") as tmp:
         tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
@@ -518,7 +561,7 @@ def cmd_planar(a) -> None:
         "units": {"x,y": "mm"},
         "z_mm": p["z_mm"],
         "views": [view],
-        "calibration": str(out / "calibration.yaml"),
+        "calibration": "calibration.yaml",  # next to this file
     }
     with atomic_path(out / "tracksplane.meta.yaml") as tmp:
         tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
@@ -680,6 +723,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=512)
     p.add_argument("--fps", type=float, default=30.0)
+
+    p = stage(
+        "check", cmd_check, "check an experiment folder: its settings, videos and frames",
+        out=False,
+    )  # fmt: skip
+    p.add_argument("--out", help="write what was found to this YAML file")
 
     for name, func, help_ in [
         (

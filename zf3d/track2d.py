@@ -113,6 +113,8 @@ ANNEAL_PX = 1.5  # position jitter of a redrawn particle, px
 ANNEAL_DEG = 6.0  # orientation jitter of a redrawn particle, deg
 CHUNK_OVERLAP = 60  # frames shared by consecutive chunks, where their ids are matched
 SPLIT_AREA_RATIO = 1.5  # blobs this many single-fish areas large are tried for a split
+BLANK_RANGE = 8  # grey levels: sampled frames spanning fewer are blank (no fish to see)
+MAX_FOREGROUND = 0.5  # a frame with more of its pixels foreground than this shows no fish
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -1175,7 +1177,12 @@ def track(
             pol = polarity(frame, background)
             log.info("fish polarity: %s", pol)
         diff = contrast(frame, background, pol)
-        labels, blobs = find_blobs(mask_from_contrast(diff, p["threshold"]), p["min_area_px"])
+        mask = mask_from_contrast(diff, p["threshold"])
+        if np.count_nonzero(mask) > MAX_FOREGROUND * mask.size:
+            # a dropped (black), flashed or shaken frame, not fish: nothing observed
+            odd_frames.append(t)
+            mask[:] = False
+        labels, blobs = find_blobs(mask, p["min_area_px"])
         if p["split_blobs"] and len(blobs):
             single = tracker.area_ref if tracker.initialised else float(blobs["area"].median())
             labels, blobs = split_blobs(
@@ -1183,8 +1190,17 @@ def track(
             )
         return labels, blobs
 
+    odd_frames: list[int] = []
     observations = (detect(t, f) for t, f in enumerate(frames))
-    return _run(tracker, observations, p, n_frames)
+    df = _run(tracker, observations, p, n_frames)
+    if odd_frames:
+        log.warning(
+            "%d frame(s) differ from the background almost everywhere and were treated as "
+            "empty (the fish coast): %s",
+            len(odd_frames),
+            ", ".join(map(str, odd_frames[:10])) + (", ..." if len(odd_frames) > 10 else ""),
+        )
+    return df
 
 
 def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) -> pd.DataFrame:
@@ -1198,6 +1214,7 @@ def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) 
             cols[c].append(np.asarray(out[c]))
 
     seen = 0
+    fish_sized: list[int] = []  # per tracked frame: blobs of at least half a fish's area
     # Frames before the first one that shows n_fish fish (fish merged at the start) are
     # kept (as sparse labels) and tracked backwards from that frame afterwards, so they get
     # rows too.
@@ -1208,6 +1225,9 @@ def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) 
     ):
         out = tracker.update(labels, blobs)
         seen += 1
+        if tracker.initialised:
+            area = blobs["area"].to_numpy() if len(blobs) else np.zeros(0)
+            fish_sized.append(int((area >= 0.5 * tracker.area_ref).sum()))
         if out is None:
             if len(early) < MAX_BACKWARD_FRAMES:
                 ys, xs = np.nonzero(labels)
@@ -1227,6 +1247,7 @@ def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) 
             f"track: no frame of {seen} showed {tracker.n} fish (blobs too few or too small); "
             "check n_fish, track2d.threshold, track2d.polarity and track2d.min_area_px"
         )
+    check_fish_count(np.asarray(fish_sized), tracker.n)
     df = pd.DataFrame({c: np.concatenate(v) for c, v in cols.items()})
     df = df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
     df = df.astype({"frame": np.int64, "id": np.int64, "n_in_blob": np.int64, "coasting": bool})
@@ -1239,6 +1260,41 @@ def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) 
         100.0 * df["coasting"].mean(),
     )
     return df
+
+
+def check_fish_count(fish_sized: np.ndarray, n_fish: int, min_frames: int = 10) -> None:
+    """Refuse a video that shows more fish than declared.
+
+    Identities are never created beyond ``n_fish``, so with too few declared the surplus fish
+    are silently left out, or take identities from the declared ones at every crossing.
+    Merged fish make blobs fewer, never more: more fish-sized blobs than ``n_fish`` in most
+    frames means more fish.
+
+    Parameters
+    ----------
+    fish_sized : ndarray, shape (n_frames,), int
+        Blobs of at least half the single-fish area, per tracked frame.
+    n_fish : int
+        The declared number of fish.
+    min_frames : int
+        Fewer tracked frames than this are too few to judge.
+
+    Raises
+    ------
+    Zf3dError
+        When the median frame holds more than ``n_fish`` fish-sized blobs.
+    """
+    fish_sized = np.asarray(fish_sized)
+    if fish_sized.size < min_frames:
+        return
+    median = int(np.median(fish_sized))
+    if median > n_fish:
+        frac = float(np.mean(fish_sized > n_fish))
+        raise Zf3dError(
+            f"{median} fish-sized blobs in the median frame ({100 * frac:.0f} % of "
+            f"{fish_sized.size} frames show more than {n_fish}), but fish: {n_fish}; set "
+            "fish: to the number of fish in the video in experiment.yaml"
+        )
 
 
 def detection_observations(
@@ -1426,6 +1482,12 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     if p["fit_motion"]:
         return _track_fitted(source, n_fish, p)
     sample = source.sample(int(p["background_frames"]))
+    lo, hi = int(sample.min()), int(sample.max())
+    if hi - lo < BLANK_RANGE:
+        raise Zf3dError(
+            f"{source.path}: blank video: every sampled frame is uniform (grey levels "
+            f"{lo}-{hi} in {len(sample)} frames); check the recording (lens cap, exposure)"
+        )
     background = estimate_background(sample)
     if p["polarity"] == "auto":
         p["polarity"] = polarity(sample, background)

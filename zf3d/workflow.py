@@ -8,6 +8,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from zf3d.errors import Zf3dError
 from zf3d.export import export_paths
 from zf3d.io.experiment import Experiment, find_experiments, load_experiment
 
@@ -19,6 +20,10 @@ class Target:
     exp: Experiment
     out: str
     overlay: bool = False  # config overlay.enabled: overlay videos of the views
+
+    @property
+    def root(self) -> Path:
+        return self.exp.root
 
     @property
     def has_gt3d(self) -> bool:
@@ -89,20 +94,45 @@ class Target:
         return files
 
 
-def targets(config: dict) -> dict[str, Target]:
-    """Output folder -> :class:`Target` for every experiment of the workflow config.
+@dataclass(frozen=True)
+class Unloadable:
+    """An experiment whose folder does not load: its one job, ``check``, fails with the error.
+
+    So one bad experiment fails on its own, and with ``--keep-going`` the others of the run
+    still complete, instead of the whole workflow failing while Snakemake parses it.
+    """
+
+    root: Path
+    out: str
+    error: str
+
+    def files(self) -> list[str]:
+        return [f"{self.out}/check.yaml"]
+
+
+def targets(config: dict) -> dict[str, Target | Unloadable]:
+    """Output folder -> :class:`Target` (or :class:`Unloadable`) for every experiment of the
+    workflow config.
 
     ``config["outdir"]`` (used by ``zf3d run``) sends a single experiment straight to that
     folder; otherwise each experiment goes to ``<results>/<name>``.
     """
-    exps = [load_experiment(p) for p in find_experiments(config["experiments"])]
+    roots = find_experiments(config["experiments"])
     overlay = bool(config.get("overlay", {}).get("enabled", False))
     if config.get("outdir"):
-        if len(exps) != 1:
+        if len(roots) != 1:
             raise ValueError("outdir is only for a single experiment")
-        return {str(config["outdir"]): Target(exps[0], str(config["outdir"]), overlay)}
-    res = str(config["results"]).rstrip("/")
-    return {f"{res}/{e.name}": Target(e, f"{res}/{e.name}", overlay) for e in exps}
+        outs = [str(config["outdir"])]
+    else:
+        res = str(config["results"]).rstrip("/")
+        outs = [f"{res}/{Path(r).resolve().name}" for r in roots]
+    tgts: dict[str, Target | Unloadable] = {}
+    for root, out in zip(roots, outs, strict=True):
+        try:
+            tgts[out] = Target(load_experiment(root), out, overlay)
+        except Zf3dError as err:
+            tgts[out] = Unloadable(Path(root), out, str(err))
+    return tgts
 
 
 def out_regex(tgts: dict[str, Target]) -> str:
@@ -128,8 +158,8 @@ def calib_inputs(tgt: Target) -> list[str]:
     return [str(tgt.exp.calib_source(v)) for v in tgt.exp.views]
 
 
-def exp_dir(tgt: Target) -> str:
-    return str(Path(tgt.exp.root))
+def exp_dir(tgt: Target | Unloadable) -> str:
+    return str(Path(tgt.root))
 
 
 def export_outputs(kind: str) -> list[str]:
