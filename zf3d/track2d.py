@@ -1288,6 +1288,12 @@ def check_fish_count(fish_sized: np.ndarray, n_fish: int, min_frames: int = 10) 
     if fish_sized.size < min_frames:
         return
     median = int(np.median(fish_sized))
+    log.info(
+        "fish-sized blobs per frame: median %d, max %d (fish: %d)",
+        median,
+        int(fish_sized.max()),
+        n_fish,
+    )
     if median > n_fish:
         frac = float(np.mean(fish_sized > n_fish))
         raise Zf3dError(

@@ -1,4 +1,5 @@
-"""Determinism: the same input and seed give byte-identical tabular outputs.
+"""Determinism and resuming: the same input and seed give byte-identical tabular outputs,
+also after a run killed half-way was started again.
 
 The whole workflow runs twice on one synthetic stereo experiment, with ``--cores 2`` and
 ``--cores 1``, and every tabular output is compared by its sha256. The
@@ -11,13 +12,16 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
-from workflow_helpers import run_snakemake, venv_env
+from workflow_helpers import REPO, run_snakemake, venv_env
 
 from zf3d.synth import make_experiment
 
@@ -90,6 +94,7 @@ def two_runs(tmp_path_factory):
         run_snakemake(tmp, exp, tmp / f"results_{name}", "--cores", str(cores),
                       "--configfile", str(override))  # fmt: skip
         runs[name] = tmp / f"results_{name}" / "exp"
+    runs["exp"], runs["override"] = exp, override
     return runs
 
 
@@ -134,3 +139,43 @@ def test_track2d_one_and_two_workers_write_identical_bytes(tmp_path):
         assert f"{workers} worker(s)" in proc.stderr, proc.stderr[-3000:]
         digests[workers] = hashlib.sha256((out / "tracks2d" / "top.csv").read_bytes()).hexdigest()
     assert digests[1] == digests[2], "tracks2d/top.csv differs between --workers 1 and 2"
+
+
+def test_a_run_killed_during_tracking_resumes_to_the_same_outputs(two_runs, tmp_path):
+    """SIGKILL to the whole run (snakemake and its jobs) while the views are tracked; then
+    ``--unlock`` (the kill leaves Snakemake's lock) and the same command again."""
+    results = tmp_path / "results"
+    exp, override = two_runs["exp"], str(two_runs["override"])
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
+           "--cores", "2", "--configfile", override, "--directory", str(tmp_path),
+           "--config", f"experiments={exp}", f"results={results}"]  # fmt: skip
+    out = results / "exp"
+
+    def tracking() -> str | None:
+        """The view being tracked while some output is already complete, if any."""
+        for view in ("top", "front"):
+            log = out / "logs" / f"track2d_{view}.log"
+            busy = log.is_file() and "chunks of about" in log.read_text()
+            if busy and not (out / "tracks2d" / f"{view}.csv").exists() and output_hashes(out):
+                return view
+        return None
+
+    proc = subprocess.Popen(cmd, env=venv_env(), start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 300
+    while (view := tracking()) is None:
+        assert proc.poll() is None and time.monotonic() < deadline, "no kill point was seen"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "tracks2d" / f"{view}.csv").exists(), f"killed too late: {view} tracked"
+    # what the kill left is complete (the same bytes as the uninterrupted run): outputs are
+    # written under a temporary name and renamed when whole
+    left = output_hashes(out)
+    ref = output_hashes(two_runs["a"])
+    assert left and not [f for f in left if left[f] != ref.get(f)], left
+    again = [*cmd[:3], "--unlock", *cmd[3:]]
+    subprocess.run(again, env=venv_env(), check=True, capture_output=True)
+    run_snakemake(tmp_path, exp, results, "--configfile", override)
+    diff = differences(ref, output_hashes(out))
+    assert not diff, f"resumed run differs from the uninterrupted one: {diff}"
