@@ -1512,7 +1512,7 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     ]
     chunk_p = {**p, "stitch": {**p["stitch"], "enabled": False}}
     jobs = [
-        (str(source.path), s, e, n_fish, {**chunk_p, "seed": int(p["seed"]) + k}, background)
+        (source, s, e, n_fish, {**chunk_p, "seed": int(p["seed"]) + k}, background)
         for k, (s, e) in enumerate(spans)
     ]
     log.info(
@@ -1554,14 +1554,12 @@ def _track_fitted(source, n_fish: int, p: dict) -> pd.DataFrame:
 
 
 def _track_chunk(job: tuple) -> pd.DataFrame:
-    """Track frames ``start .. stop - 1`` of a video (one chunk; runs in a worker process)."""
-    from zf3d.io.video import FrameSource
-
-    path, start, stop, n_fish, p, background = job
-    src = FrameSource(path)
+    """Track frames ``start .. stop - 1`` of a source (one chunk; runs in a worker process;
+    a :class:`~zf3d.io.video.FrameSource` pickles as its path and frame window)."""
+    src, start, stop, n_fish, p, background = job
     rng = np.random.default_rng(int(p["seed"]))
     df = track(
         src.frames(start, stop), n_fish, p, rng, background=background, n_frames=stop - start
     )
-    log.info("%s: chunk of frames %d-%d tracked", path, start, stop - 1)
+    log.info("%s: chunk of frames %d-%d tracked", src.path, start, stop - 1)
     return df.assign(frame=df["frame"] + start)

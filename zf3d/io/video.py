@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import queue
 import threading
 from collections.abc import Iterator
@@ -80,11 +81,14 @@ class FrameSource:
         ``(width, height)``, px.
     fps : float or None
         Frame rate of the video file (None for image folders).
+    offset : int
+        The file's frame that is this source's frame 0 (see :meth:`window`).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.fps: float | None = None
+        self.offset = 0
         if self.path.is_dir():
             self._files = image_files(self.path)
             if not self._files:
@@ -124,6 +128,20 @@ class FrameSource:
     def __len__(self) -> int:
         return self.n_frames
 
+    def window(self, start: int, stop: int) -> FrameSource:
+        """Frames ``start .. stop - 1`` as a source of their own, numbered from 0.
+
+        For views whose recordings started at different times (``frame_offset`` in
+        experiment.yaml): each view's window covers the same instants.
+        """
+        if not 0 <= start < stop <= self.n_frames:
+            raise Zf3dError(
+                f"{self.path}: frames {start}-{stop - 1} are outside its {self.n_frames} frames"
+            )
+        win = copy.copy(self)
+        win.offset, win.n_frames = self.offset + start, stop - start
+        return win
+
     def __iter__(self) -> Iterator[np.ndarray]:
         """Yield frames in order as (height, width) uint8 arrays."""
         return self.frames()
@@ -140,6 +158,7 @@ class FrameSource:
 
     def _frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         stop = self.n_frames if stop is None else min(stop, self.n_frames)
+        start, stop = start + self.offset, stop + self.offset  # frames of the file
         if self._files is not None:
             for f in self._files[start:stop]:
                 img = self._read_image(f)
@@ -166,7 +185,8 @@ class FrameSource:
     def sample(self, n: int) -> np.ndarray:
         """``n`` frames evenly spaced over the source, shape (n, height, width) uint8."""
         n = max(1, min(n, self.n_frames))
-        wanted = set(np.linspace(0, self.n_frames - 1, n).round().astype(int).tolist())
+        wanted = np.linspace(0, self.n_frames - 1, n).round().astype(int) + self.offset
+        wanted = set(wanted.tolist())
         if self._files is not None:
             return np.stack([self._read_image(self._files[i]) for i in sorted(wanted)])
         out = []

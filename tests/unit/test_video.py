@@ -1,0 +1,55 @@
+"""Frame sources: windows of a video or an image folder (views with a frame offset)."""
+
+from __future__ import annotations
+
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from zf3d.errors import Zf3dError
+from zf3d.io.video import FrameSource
+
+
+def _numbered(n: int) -> list[np.ndarray]:
+    """Frames whose grey level says their index."""
+    return [np.full((48, 64), 2 * i + 20, np.uint8) for i in range(n)]
+
+
+@pytest.fixture(params=["folder", "video"])
+def source(request, tmp_path):
+    frames = _numbered(100)
+    if request.param == "folder":
+        for i, f in enumerate(frames):
+            cv2.imwrite(str(tmp_path / f"f{i:04d}.png"), f)
+        return FrameSource(tmp_path)
+    path = tmp_path / "v.avi"  # FFV1: lossless, the grey levels survive
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 30, (64, 48))
+    for f in frames:
+        out.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    out.release()
+    return FrameSource(path)
+
+
+def _index(frame: np.ndarray) -> int:
+    return int(round((float(np.median(frame)) - 20) / 2))
+
+
+def test_window_numbers_frames_from_its_start(source):
+    win = source.window(30, 80)
+    assert len(win) == 50 and win.offset == 30 and len(source) == 100
+    assert [_index(f) for f in win.frames(0, 3)] == [30, 31, 32]
+    assert [_index(f) for f in win.frames(48)] == [78, 79]  # stops at the window's end
+    assert [_index(f) for f in win.sample(3)] == [30, 54, 79]
+    inner = win.window(10, 20)  # a window of a window: offsets add up
+    assert inner.offset == 40 and [_index(f) for f in inner.frames(0, 2)] == [40, 41]
+    # worker processes get the window, not the whole file
+    again = pickle.loads(pickle.dumps(win))
+    assert [_index(f) for f in again.frames(0, 1)] == [30]
+
+
+@pytest.mark.parametrize("start,stop", [(-1, 10), (10, 10), (90, 101)])
+def test_window_outside_the_source_is_an_error(source, start, stop):
+    with pytest.raises(Zf3dError, match="outside its 100 frames"):
+        source.window(start, stop)
