@@ -71,19 +71,36 @@ def _fps(exp, sources) -> float:
     )
 
 
-def _check_views(exp) -> None:
-    """The videos of a stereo experiment must be synchronised: same frame count and rate."""
+def _view_sources(exp) -> dict:
+    """The video of every view, as a frame source over the instants all views share.
+
+    ``frame_offset: {VIEW: N}`` in experiment.yaml says that frame N of VIEW's video is the
+    experiment's frame 0 (its camera started N frames early); the views are then tracked
+    over the frames they have in common. Without offsets the videos must be synchronised:
+    same frame count and rate.
+
+    Returns
+    -------
+    dict
+        View name -> :class:`zf3d.io.video.FrameSource` window, frame 0 = the experiment's.
+    """
     from zf3d.io.video import FrameSource
 
+    yml = exp.root / "experiment.yaml"
     srcs = {v: FrameSource(exp.video(v)) for v in exp.views if exp.video(v) is not None}
-    if len(srcs) < 2:
-        return
-    if len({s.n_frames for s in srcs.values()}) > 1:
-        desc = ", ".join(f"{s.path.name}: {s.n_frames}" for s in srcs.values())
-        raise Zf3dError(
-            f"{exp.root / 'videos'}: views have different frame counts ({desc}); "
-            "the views of an experiment must be synchronised recordings of equal length"
-        )
+    offsets = {v: 0 for v in srcs} | dict(exp.config.get("frame_offset") or {})
+    for v, o in offsets.items():
+        if v not in srcs:
+            have = ", ".join(srcs) or "none"
+            raise Zf3dError(
+                f"{yml}: frame_offset names {v!r}, not a view with a video ({have}); "
+                "remove it or fix the name"
+            )
+        if not 0 <= o < srcs[v].n_frames:
+            raise Zf3dError(
+                f"{yml}: frame_offset {v}: {o} is outside the video's {srcs[v].n_frames} "
+                f"frames ({srcs[v].path})"
+            )
     rates = [s.fps for s in srcs.values() if s.fps]
     if rates and max(rates) > min(rates) * (1 + FPS_TOLERANCE):
         desc = ", ".join(f"{s.path.name}: {s.fps:g}" for s in srcs.values() if s.fps)
@@ -91,25 +108,37 @@ def _check_views(exp) -> None:
             f"{exp.root / 'videos'}: views have different frame rates ({desc} frames/s); "
             "record the views at one frame rate, or resample one, e.g. ffmpeg -i IN -r 30 OUT"
         )
+    lengths = {v: s.n_frames - offsets[v] for v, s in srcs.items()}
+    if len(set(lengths.values())) > 1 and not any(offsets.values()):
+        desc = ", ".join(f"{s.path.name}: {s.n_frames}" for s in srcs.values())
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: views have different frame counts ({desc}); the views "
+            "must be synchronised recordings, or give the known offset in experiment.yaml, "
+            "e.g. frame_offset: {front: 12}"
+        )
+    n = min(lengths.values(), default=0)
+    if len(set(lengths.values())) > 1:
+        log.info("views with frame offsets %s: the %d frames they share", offsets, n)
+    return {v: s.window(offsets[v], offsets[v] + n) for v, s in srcs.items()}
 
 
 # -- subcommands ----------------------------------------------------------------------------
 def cmd_check(a) -> None:
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import atomic_path
-    from zf3d.io.video import FrameSource
+    from zf3d.workflow import check_calibration
 
     exp = load_experiment(a.experiment)
-    _check_views(exp)
+    check_calibration(exp)
+    sources = _view_sources(exp)
     views = {}
     for v in exp.views:
-        path = exp.video(v)
-        if path is None:
+        if v not in sources:
             views[v] = {"detections": str(exp.detections(v))}
             continue
-        src = FrameSource(path)
-        views[v] = {"video": str(path), "frames": src.n_frames, "fps": src.fps,
-                    "size_px": list(src.size)}  # fmt: skip
+        src = sources[v]
+        views[v] = {"video": str(src.path), "frames": src.n_frames, "first_frame": src.offset,
+                    "fps": src.fps, "size_px": list(src.size)}  # fmt: skip
     given = (exp.root / "calibration.yaml").is_file()
     summary = {
         "experiment": str(exp.root),
@@ -228,7 +257,6 @@ def cmd_track2d(a) -> None:
     from zf3d import track2d
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import read_table, write_table
-    from zf3d.io.video import FrameSource
 
     exp = load_experiment(a.experiment)
     if a.view not in exp.views:
@@ -257,8 +285,7 @@ def cmd_track2d(a) -> None:
             out,
         )
         return
-    _check_views(exp)
-    src = FrameSource(path)
+    src = _view_sources(exp)[a.view]
     t0 = time.perf_counter()
     params = _params(a.params)
     if a.workers is not None:
@@ -285,7 +312,6 @@ def cmd_overlay(a) -> None:
     from zf3d import overlay
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import read_table
-    from zf3d.io.video import FrameSource
 
     exp = load_experiment(a.experiment)
     if a.view not in exp.views:
@@ -297,7 +323,7 @@ def cmd_overlay(a) -> None:
             f"({exp.detections(a.view)}), no video to draw on; add videos/{a.view}.mp4"
         )
     tracks = read_table(a.tracks2d, overlay.REQUIRED_COLUMNS)
-    src = FrameSource(path)
+    src = _view_sources(exp)[a.view]
     t0 = time.perf_counter()
     res = overlay.write_overlay(
         src,

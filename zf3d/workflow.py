@@ -96,7 +96,8 @@ class Target:
 
 @dataclass(frozen=True)
 class Unloadable:
-    """An experiment whose folder does not load: its one job, ``check``, fails with the error.
+    """An experiment that cannot run (its folder does not load, or a stereo experiment has
+    no calibration): its one job, ``check``, fails with the error.
 
     So one bad experiment fails on its own, and with ``--keep-going`` the others of the run
     still complete, instead of the whole workflow failing while Snakemake parses it.
@@ -108,6 +109,25 @@ class Unloadable:
 
     def files(self) -> list[str]:
         return [f"{self.out}/check.yaml"]
+
+
+def check_calibration(exp: Experiment) -> None:
+    """A stereo experiment needs its cameras calibrated: board images or a calibration.
+
+    Raises
+    ------
+    Zf3dError
+        Naming the views without board images.
+    """
+    if not exp.stereo or (exp.root / "calibration.yaml").is_file():
+        return
+    missing = [v for v in exp.views if exp.calib_source(v) is None]
+    if missing:
+        raise Zf3dError(
+            f"{exp.root / 'calib'}: no board images for view(s) {', '.join(missing)} of a stereo "
+            f"experiment; add calib/{missing[0]}/*.png (or calib/{missing[0]}.mp4) for every "
+            "view, or a ready calibration.yaml"
+        )
 
 
 def targets(config: dict) -> dict[str, Target | Unloadable]:
@@ -129,7 +149,9 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
     tgts: dict[str, Target | Unloadable] = {}
     for root, out in zip(roots, outs, strict=True):
         try:
-            tgts[out] = Target(load_experiment(root), out, overlay)
+            exp = load_experiment(root)
+            check_calibration(exp)
+            tgts[out] = Target(exp, out, overlay)
         except Zf3dError as err:
             tgts[out] = Unloadable(Path(root), out, str(err))
     return tgts

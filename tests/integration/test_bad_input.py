@@ -150,7 +150,9 @@ CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
     "views at different frame rates": (
         "stereo", other_fps, "track2d", ["videos", "30", "25", "frame rate"]
     ),
-    "stereo without calibration": ("stereo", no_calibration, "calibrate", ["calib/top"]),
+    "stereo without calibration": (
+        "stereo", no_calibration, "check", ["calib", "top, front", "calibration.yaml"]
+    ),
     "board in too few images": (
         "stereo", too_few_boards, "calibrate", ["calib/top", "add board images"]
     ),
@@ -168,6 +170,7 @@ CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
 }  # fmt: skip
 
 STAGE_OUTPUTS = {
+    "check": ["check.yaml"],
     "track2d": ["tracks2d/top.csv", "tracks2d/front.csv"],
     "calibrate": ["calibration.yaml", "calibration_qc.png"],
 }
@@ -175,6 +178,8 @@ STAGE_OUTPUTS = {
 
 def _stage(stage: str, exp: Path, out: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "zf3d", stage, str(exp), "--out", str(out)]
+    if stage == "check":  # the workflow's job for an experiment that cannot run
+        cmd[-1] = str(out / "check.yaml")
     if stage == "track2d":
         cmd += ["--view", "top"]
     return subprocess.run(cmd, env=venv_env(), capture_output=True, text=True, timeout=300)
@@ -219,7 +224,7 @@ def test_keep_going_finishes_the_other_experiments(bases, tmp_path):
     root = tmp_path / "exps"
     root.mkdir()
     shutil.copytree(bases["mono"], root / "good")
-    for name in ("unknown key", "all-black video", "truncated video"):
+    for name in ("unknown key", "stereo without calibration", "all-black video", "truncated video"):
         base, breaker, *_ = CASES[name]
         exp = root / name.replace(" ", "_")
         shutil.copytree(bases[base], exp)
@@ -234,6 +239,7 @@ def test_keep_going_finishes_the_other_experiments(bases, tmp_path):
     assert (results / "good" / "tracks2d" / "top.csv").is_file()
     for name, needle in [
         ("unknown_key", "'fsh' was unexpected"),
+        ("stereo_without_calibration", "no board images for view(s) top, front"),
         ("all-black_video", "blank video"),
         ("truncated_video", "cannot read any frame"),
     ]:
@@ -241,3 +247,39 @@ def test_keep_going_finishes_the_other_experiments(bases, tmp_path):
         assert not (out / "report.html").exists() and not (out / "tracks2d" / "top.csv").exists()
         logs = "".join(p.read_text() for p in (out / "logs").glob("*.log"))
         assert needle in logs, (name, logs[-1000:])
+
+
+def test_frame_offset_aligns_a_view_that_started_early(bases, tmp_path):
+    """``frame_offset: {front: 7}``: the front camera started 7 frames early. Its tracks
+    over the shared frames equal those of the aligned recording, byte for byte (lossless
+    image folders, so the only difference is the 7 extra frames)."""
+
+    def as_folder(exp: Path, view: str, lead: int) -> None:
+        video = exp / "videos" / f"{view}.mp4"
+        frames = _frames(video)
+        video.unlink()
+        folder = exp / "videos" / view
+        folder.mkdir()
+        rng = np.random.default_rng(0)
+        extra = [rng.integers(0, 255, frames[0].shape, dtype=np.uint8) for _ in range(lead)]
+        for i, f in enumerate(extra + frames):
+            cv2.imwrite(str(folder / f"{i:05d}.png"), f)
+
+    aligned, shifted = tmp_path / "aligned", tmp_path / "shifted"
+    for exp, lead in ((aligned, 0), (shifted, 7)):
+        shutil.copytree(bases["stereo"], exp)
+        as_folder(exp, "top", 0)
+        as_folder(exp, "front", lead)
+    proc = _stage("track2d", shifted, tmp_path / "out_no_offset")
+    assert proc.returncode == 2 and "frame_offset: {front: 12}" in proc.stderr, proc.stderr
+    _yaml(shifted, "fish: 3\n", "fish: 3\nframe_offset: {front: 7}\n")
+    for exp in (aligned, shifted):
+        for view in ("top", "front"):
+            cmd = [sys.executable, "-m", "zf3d", "track2d", str(exp), "--view", view,
+                   "--out", str(tmp_path / f"out_{exp.name}")]  # fmt: skip
+            run = subprocess.run(cmd, env=venv_env(), capture_output=True, text=True)
+            assert run.returncode == 0, run.stderr[-2000:]
+    for view in ("top", "front"):
+        a = (tmp_path / "out_aligned" / "tracks2d" / f"{view}.csv").read_bytes()
+        b = (tmp_path / "out_shifted" / "tracks2d" / f"{view}.csv").read_bytes()
+        assert a == b, view
