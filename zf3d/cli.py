@@ -256,7 +256,7 @@ def _placeholder_qc(path: Path, text: str) -> None:
 def cmd_track2d(a) -> None:
     from zf3d import track2d
     from zf3d.io.experiment import load_experiment
-    from zf3d.io.tables import read_table, write_table
+    from zf3d.io.tables import read_detections, write_table
 
     exp = load_experiment(a.experiment)
     if a.view not in exp.views:
@@ -264,7 +264,8 @@ def cmd_track2d(a) -> None:
     path = exp.video(a.view)
     out = Path(a.out) / "tracks2d" / f"{a.view}.csv"
     if path is None:
-        det = read_table(exp.detections(a.view), ["frame", "x", "y"])
+        size = exp.image_size(a.view)
+        det = read_detections(exp.detections(a.view), size)
         if len(exp.views) > 1:
             # Several views: the 3D linker gives the identities, on unlinked candidates.
             write_table(track2d.unlinked_detections(det), out)
@@ -272,7 +273,8 @@ def cmd_track2d(a) -> None:
             return
         # One view: the particle filter links the detections (point likelihood).
         t0 = time.perf_counter()
-        tracks = track2d.track_detections(det, exp.fish, _params(a.params))
+        shape = None if size is None else (size[1], size[0])
+        tracks = track2d.track_detections(det, exp.fish, _params(a.params), shape=shape)
         write_table(tracks, out)
         n_t = int(det["frame"].max()) + 1
         log.info(
@@ -421,13 +423,18 @@ def cmd_fuse3d(a) -> None:
 def cmd_export(a) -> None:
     from zf3d.export import summarize, trajectory_figure, write_exports
     from zf3d.io.experiment import load_experiment, load_yaml
-    from zf3d.io.tables import TRACKS2D_COLUMNS, TRACKS3D_COLUMNS, read_table, write_table
-    from zf3d.io.video import FrameSource
+    from zf3d.io.tables import (
+        TRACKS2D_COLUMNS,
+        TRACKS3D_COLUMNS,
+        read_detections,
+        read_table,
+        write_table,
+    )
 
     p = _params(a.params)
     exp = load_experiment(a.experiment)
     out = Path(a.out)
-    sources = [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)]
+    sources = list(_view_sources(exp).values())
     fps = _fps(exp, sources)
     n_frames = max((s.n_frames for s in sources), default=0)
     from zf3d.workflow import Target
@@ -435,7 +442,7 @@ def cmd_export(a) -> None:
     kinds = Target(exp, str(out)).export_kinds()
     if not n_frames:  # detections only: the recording spans the frames of the detections
         n_frames = 1 + max(
-            int(read_table(exp.detections(v), ["frame"])["frame"].max()) for v in exp.views
+            int(read_detections(exp.detections(v))["frame"].max()) for v in exp.views
         )
     what = a.what or "all"
     if what not in ("all", "summary", *kinds):

@@ -5,17 +5,19 @@ import pytest
 import yaml
 
 from zf3d.io.experiment import validate
-from zf3d.workflow import json_arg, targets
+from zf3d.workflow import Target, Unloadable, json_arg, targets
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _exp(root: Path, views=("top", "front"), gt=True):
+def _exp(root: Path, views=("top", "front"), gt=True, calib=True):
     root.mkdir(parents=True)
     (root / "experiment.yaml").write_text(f"fish: 2\nviews: [{', '.join(views)}]\n")
     for v in views:
         (root / "detections").mkdir(exist_ok=True)
         (root / "detections" / f"{v}.csv").write_text("frame,x,y\n")
+        if calib:
+            (root / "calib" / v).mkdir(parents=True)
     if gt:
         (root / "gt").mkdir()
         (root / "gt" / "tracks3d.csv").write_text("frame,id,x,y,z\n")
@@ -42,6 +44,20 @@ def test_targets_list_the_output_contract(tmp_path):
     # zf3d run: one experiment straight into a folder
     one = targets({"experiments": str(tmp_path / "exps" / "a"), "results": "r", "outdir": "X"})
     assert list(one) == ["X"]
+
+
+def test_an_experiment_that_cannot_run_is_one_failing_check_job(tmp_path):
+    _exp(tmp_path / "exps" / "good")
+    _exp(tmp_path / "exps" / "nocalib", calib=False)
+    (tmp_path / "exps" / "badyaml").mkdir(parents=True)
+    (tmp_path / "exps" / "badyaml" / "experiment.yaml").write_text("fish: [\n")
+    t = targets({"experiments": str(tmp_path / "exps"), "results": "res"})
+    assert isinstance(t["res/good"], Target)
+    for name, needle in [("nocalib", "no board images for view(s) top, front"),
+                         ("badyaml", "experiment.yaml")]:  # fmt: skip
+        tgt = t[f"res/{name}"]
+        assert isinstance(tgt, Unloadable) and needle in tgt.error, tgt
+        assert tgt.files() == [f"res/{name}/check.yaml"]
 
 
 def test_json_arg_is_stable():

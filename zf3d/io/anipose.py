@@ -29,7 +29,18 @@ import numpy as np
 
 from zf3d.camera import Camera, CameraGroup
 from zf3d.errors import Zf3dError
+from zf3d.io.calibration import (
+    check_distortion,
+    check_image_size,
+    check_intrinsics,
+    check_rotation,
+    numbers,
+    shown_name,
+)
+from zf3d.io.experiment import one_line, read_text, short
 from zf3d.io.tables import atomic_path
+
+NEEDS = "each [cam_N] needs matrix (3 x 3), rotation (3), translation (3), optionally distortions"
 
 
 def read_anipose_toml(path: str | Path, length_scale: float = 1.0) -> CameraGroup:
@@ -47,14 +58,23 @@ def read_anipose_toml(path: str | Path, length_scale: float = 1.0) -> CameraGrou
     CameraGroup
         Cameras in ``cam_0, cam_1, ...`` order; world = aniposelib's world frame
         (``"anipose"``); the ``[metadata]`` table in ``metadata``.
+
+    Raises
+    ------
+    Zf3dError
+        Not UTF-8 TOML, no ``[cam_N]`` tables, a fisheye camera, or a ``matrix``,
+        ``distortions``, ``rotation``, ``translation`` or ``size`` that is not a valid
+        camera (see :func:`zf3d.io.calibration.check_intrinsics` and its siblings).
     """
     path = Path(path)
-    if not path.is_file():
-        raise Zf3dError(f"{path}: file not found")
+    text = read_text(path, "TOML")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise Zf3dError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
+        raise Zf3dError(f"{path}: not valid TOML ({one_line(exc, 150)}); fix the syntax") from exc
+    except RecursionError as exc:
+        # tomllib parses nested arrays and inline tables recursively
+        raise Zf3dError(f"{path}: TOML nested too deeply to read; flatten it") from exc
     keys = sorted(
         (k for k in data if k.startswith("cam_") and k[4:].isdigit()), key=lambda k: int(k[4:])
     )
@@ -63,30 +83,37 @@ def read_anipose_toml(path: str | Path, length_scale: float = 1.0) -> CameraGrou
     cams = []
     for k in keys:
         sec = data[k]
-        name = str(sec.get("name", k))
-        if sec.get("fisheye", False):
+        if not isinstance(sec, dict):
+            raise Zf3dError(f"{path}: {k} must be a [{k}] table, got {short(sec)}; {NEEDS}")
+        name = sec.get("name", k)
+        if not isinstance(name, str) or not name:
+            raise Zf3dError(f"{path}: [{k}] name must be a text view name, got {short(name)}")
+        where = f"{path}: [{k}] ({shown_name(name)})"
+        fisheye = sec.get("fisheye", False)
+        if not isinstance(fisheye, bool):
+            raise Zf3dError(f"{where}: fisheye must be true or false, got {short(fisheye)}")
+        if fisheye:
             raise Zf3dError(
-                f"{path}: [{k}] ({name}) uses aniposelib's fisheye model, which zf3d does not "
-                "support; recalibrate with the pinhole model"
+                f"{where} uses aniposelib's fisheye model, which zf3d does not support; "
+                "recalibrate with the pinhole model"
             )
-        try:
-            K = np.asarray(sec["matrix"], dtype=np.float64).reshape(3, 3)
-            dist = np.asarray(sec.get("distortions", np.zeros(5)), dtype=np.float64).ravel()
-            rvec = np.asarray(sec["rotation"], dtype=np.float64).reshape(3)
-            t = np.asarray(sec["translation"], dtype=np.float64).reshape(3) * length_scale
-            size = tuple(int(v) for v in sec.get("size", (0, 0)))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise Zf3dError(
-                f"{path}: [{k}] ({name}) needs matrix (3 x 3), distortions, rotation (3), "
-                f"translation (3) ({exc})"
-            ) from exc
-        R = cv2.Rodrigues(rvec)[0]
+        missing = [key for key in ("matrix", "rotation", "translation") if key not in sec]
+        if missing:
+            raise Zf3dError(f"{where}: {', '.join(missing)} missing; {NEEDS}")
+        K = check_intrinsics(sec["matrix"], where, "matrix")
+        dist = check_distortion(sec.get("distortions", np.zeros(5)), where, "distortions")
+        rvec = numbers(sec["rotation"], 3, "rotation", where, "a Rodrigues vector [rx, ry, rz]")
+        R = check_rotation(cv2.Rodrigues(rvec)[0], where, "rotation")
+        t = numbers(sec["translation"], 3, "translation", where, "[tx, ty, tz]") * length_scale
+        size = check_image_size(sec.get("size", (0, 0)), where, "size")
         cams.append(Camera(name, K, dist, R, t, size))
     names = [c.name for c in cams]
     if len(set(names)) != len(names):
-        raise Zf3dError(f"{path}: camera names {names} are not unique")
+        raise Zf3dError(f"{path}: camera names {short(names, 200)} are not unique; rename them")
     meta = data.get("metadata", {})
-    return CameraGroup(cams, world="anipose", metadata=dict(meta) if meta else {})
+    if not isinstance(meta, dict):
+        raise Zf3dError(f"{path}: metadata must be a [metadata] table, got {short(meta)}")
+    return CameraGroup(cams, world="anipose", metadata=dict(meta))
 
 
 def _fmt(v) -> str:

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from importlib import resources
@@ -28,17 +29,51 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".pgm", ".tif", ".tiff", ".bmp")
 BOARDS_DIR = Path(__file__).resolve().parents[2] / "calib" / "boards"
 
 
-def load_yaml(path: Path) -> dict:
-    """Read a YAML mapping, with a one-line error naming the file."""
+def one_line(text: str, limit: int = 300) -> str:
+    """``text`` with its whitespace runs (newlines included) collapsed, cut to ``limit`` chars.
+
+    Error messages quote values and third-party messages; the CLI reports one line.
+    """
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def short(value, limit: int = 60) -> str:
+    """A one-line ``repr`` of ``value`` for error messages, at most ``limit`` chars."""
+    return one_line(repr(value), limit)
+
+
+def read_text(path: Path, what: str = "text") -> str:
+    """The UTF-8 text of ``path``, with a one-line :class:`Zf3dError` for other encodings."""
     path = Path(path)
     if not path.is_file():
         raise Zf3dError(f"{path}: file not found")
+    data = path.read_bytes()
     try:
-        data = yaml.safe_load(path.read_text())
+        # a byte-order mark (Windows editors) is not part of the text
+        return data.decode("utf-8").removeprefix("\ufeff")
+    except UnicodeDecodeError as exc:
+        raise Zf3dError(
+            f"{path}: not UTF-8 {what} (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+            "save the file as UTF-8"
+        ) from exc
+
+
+def load_yaml(path: Path) -> dict:
+    """Read a YAML mapping, with a one-line error naming the file."""
+    path = Path(path)
+    text = read_text(path, "YAML")
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         line = getattr(getattr(exc, "problem_mark", None), "line", None)
         where = f" (line {line + 1})" if line is not None else ""
-        raise Zf3dError(f"{path}: not valid YAML{where}; fix the syntax") from exc
+        problem = getattr(exc, "problem", None)
+        why = f": {one_line(problem, 100)}" if problem else ""
+        raise Zf3dError(f"{path}: not valid YAML{where}{why}; fix the syntax") from exc
+    except RecursionError as exc:
+        # PyYAML composes nested collections recursively
+        raise Zf3dError(f"{path}: YAML nested too deeply to read; flatten it") from exc
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -52,20 +87,55 @@ def schema(name: str) -> dict:
     return yaml.safe_load(text)
 
 
+def _path_key(p) -> tuple:
+    # YAML keys may be ints or strings side by side, which do not compare
+    return (0, p, "") if isinstance(p, int) else (1, 0, str(p))
+
+
 def validate(data: dict, schema_: dict, path: Path) -> None:
     """Validate ``data`` against ``schema_``; raise a one-line :class:`Zf3dError`."""
     validator = jsonschema.Draft202012Validator(schema_)
-    errors = sorted(validator.iter_errors(data), key=lambda e: list(e.path))
+    errors = sorted(validator.iter_errors(data), key=lambda e: [_path_key(p) for p in e.path])
     if not errors:
         return
     err = errors[0]
     where = "/".join(str(p) for p in err.path) or "(top level)"
+    message = one_line(err.message, 200)
     if err.validator == "additionalProperties":
         allowed = sorted(err.schema.get("properties", {}))
-        raise Zf3dError(f"{path}: {err.message} at {where}; allowed keys: {', '.join(allowed)}")
+        raise Zf3dError(
+            f"{path}: {message} at {one_line(where, 100)}; allowed keys: {', '.join(allowed)}"
+        )
     if err.validator == "required":
-        raise Zf3dError(f"{path}: {err.message}; add it (e.g. 'fish: 5')")
-    raise Zf3dError(f"{path}: {where}: {err.message}")
+        if err.path:  # a required key of a nested mapping (e.g. world references)
+            raise Zf3dError(f"{path}: {one_line(where, 100)}: {message}; add it")
+        raise Zf3dError(f"{path}: {message}; add it (e.g. 'fish: 5')")
+    raise Zf3dError(f"{path}: {one_line(where, 100)}: {message}")
+
+
+def check_finite(data, path: Path, where: str = "") -> None:
+    """Raise a one-line :class:`Zf3dError` for the first NaN, infinite or float-overflowing
+    number in the (nested) ``data``.
+
+    JSON schema ``type: number`` lets ``.nan`` and ``.inf`` through (and integers too large
+    for a float, which later fail to convert); none is a meaningful setting.
+    """
+    if isinstance(data, dict):
+        for k, v in data.items():
+            check_finite(v, path, f"{where}/{k}" if where else str(k))
+    elif isinstance(data, list):
+        for i, v in enumerate(data):
+            check_finite(v, path, f"{where}/{i}" if where else str(i))
+    elif isinstance(data, int | float) and not isinstance(data, bool):
+        try:
+            ok = math.isfinite(float(data))
+        except OverflowError:
+            ok = False
+        if not ok:
+            raise Zf3dError(
+                f"{path}: {one_line(where or '(top level)', 100)}: {short(data, 40)} is not a "
+                "finite number; give an ordinary number"
+            )
 
 
 def _numbered(paths: list[Path]) -> list[Path]:
@@ -140,6 +210,40 @@ class Experiment:
                 return cdir / f"{view}{ext}"
         return None
 
+    def image_size(self, view: str) -> tuple[int, int] | None:
+        """The ``(width, height)`` of ``view``'s images in px, when the experiment says it.
+
+        ``experiment.yaml`` has no image size. It comes, as for ``zf3d calibrate``, from a
+        ``calibration.yaml`` given in the experiment directory (e.g. from ``zf3d
+        import-3dzef``), else from the view's board images (``calib/<view>/`` or
+        ``calib/<view>.<video>``: calibration takes the recording's camera mode as theirs).
+        The view's own video is not consulted: a view with a video needs no size from here.
+
+        Returns
+        -------
+        tuple of int or None
+            None when neither says it (a detections-only view without calibration input),
+            or the given calibration has no (non-zero) size for ``view``.
+
+        Raises
+        ------
+        Zf3dError
+            The given ``calibration.yaml`` is invalid or the first board image unreadable.
+        """
+        # lazy imports: both modules import this one
+        from zf3d.io.calibration import read_calibration
+        from zf3d.io.video import FrameSource
+
+        given = self.root / "calibration.yaml"
+        if given.is_file():
+            group = read_calibration(given)
+            if view not in group.names:
+                return None
+            w, h = group[view].image_size
+            return (w, h) if w > 0 and h > 0 else None
+        source = self.calib_source(view)
+        return None if source is None else tuple(FrameSource(source).size)
+
     @property
     def has_calibration_images(self) -> bool:
         return all(self.calib_source(v) is not None for v in self.views)
@@ -180,8 +284,8 @@ def load_experiment(path: str | Path) -> Experiment:
     Raises
     ------
     Zf3dError
-        Missing ``experiment.yaml`` or ``fish``, unknown keys, wrong types, views without
-        input.
+        Missing ``experiment.yaml`` or ``fish``, unknown keys, wrong types, NaN or infinite
+        numbers, views without input.
     """
     root = Path(path)
     if root.name == "experiment.yaml":
@@ -196,6 +300,7 @@ def load_experiment(path: str | Path) -> Experiment:
         )
     cfg = load_yaml(ypath)
     validate(cfg, schema("experiment"), ypath)
+    check_finite(cfg, ypath)
     views = cfg.get("views")
     if not views:
         found = set()

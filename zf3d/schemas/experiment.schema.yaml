@@ -19,11 +19,22 @@ properties:
     minItems: 1
     uniqueItems: true
     description: View names in order (the first one defines the 3D frame). Default, the names found in videos/.
+  frame_offset:
+    type: object
+    description: >-
+      Views whose cameras started at different times, view -> the frame of its video that
+      is the experiment's frame 0 (e.g. {front: 12}: the front camera started 12 frames
+      early). The views are tracked over the frames they share. Default, 0 for every view.
+    propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
+    additionalProperties: {type: integer, minimum: 0}
   board:
     type: object
     additionalProperties: false
     properties:
-      name: {type: string, description: "A board defined in calib/boards/NAME.yaml of the project."}
+      name:
+        type: string
+        pattern: "^[A-Za-z0-9_-]+$"  # a file stem of calib/boards/, never a path out of it
+        description: A board defined in calib/boards/NAME.yaml of the project.
       type: {enum: [checkerboard, charuco]}
       cols: {type: integer, minimum: 2}
       rows: {type: integer, minimum: 2}
