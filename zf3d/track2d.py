@@ -1298,8 +1298,8 @@ def check_fish_count(fish_sized: np.ndarray, n_fish: int, min_frames: int = 10) 
         frac = float(np.mean(fish_sized > n_fish))
         raise Zf3dError(
             f"{median} fish-sized blobs in the median frame ({100 * frac:.0f} % of "
-            f"{fish_sized.size} frames show more than {n_fish}), but fish: {n_fish}; set "
-            "fish: to the number of fish in the video in experiment.yaml"
+            f"{fish_sized.size} frames show more than {n_fish}), but experiment.yaml says "
+            f"fish: {n_fish}; set fish: {median} there if the video holds {median} fish"
         )
 
 

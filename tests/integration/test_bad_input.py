@@ -142,8 +142,8 @@ def detection_outside_image(exp):
 # case -> (base experiment, how to break it, the stage that meets it, what the line names)
 CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
     "truncated video": ("mono", truncated, "track2d", ["videos/top.mp4", "re-encode"]),
-    "zero-byte video": ("mono", zero_byte, "track2d", ["videos/top.mp4", "re-encode"]),
-    "not a video": ("mono", not_a_video, "track2d", ["videos/top.mp4", "re-encode"]),
+    "zero-byte video": ("mono", zero_byte, "track2d", ["videos/top.mp4", "0 bytes"]),
+    "not a video": ("mono", not_a_video, "track2d", ["videos/top.mp4", "not a video"]),
     "views of different length": (
         "stereo", fewer_frames, "track2d", ["videos", "top.mp4: 60", "front.mp4: 50"]
     ),
@@ -160,7 +160,7 @@ CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
     "wrong type": ("mono", wrong_type, "calibrate", ["experiment.yaml", "fish", "integer"]),
     "negative fish count": ("mono", negative_fish, "calibrate", ["experiment.yaml", "-2"]),
     "more fish than declared": (
-        "mono", more_fish_than_declared, "track2d", ["videos/top.mp4", "fish: 1", "set fish:"]
+        "mono", more_fish_than_declared, "track2d", ["videos/top.mp4", "fish: 1", "set fish: 3"]
     ),
     "all-black video": ("mono", all_black, "track2d", ["videos/top.mp4", "blank"]),
     "NaN in detections": ("mono", nan_detection, "track2d", ["detections/top.csv", "NaN"]),
@@ -241,7 +241,7 @@ def test_keep_going_finishes_the_other_experiments(bases, tmp_path):
         ("unknown_key", "'fsh' was unexpected"),
         ("stereo_without_calibration", "no board images for view(s) top, front"),
         ("all-black_video", "blank video"),
-        ("truncated_video", "cannot read any frame"),
+        ("truncated_video", "re-encode it"),
     ]:
         out = results / name
         assert not (out / "report.html").exists() and not (out / "tracks2d" / "top.csv").exists()

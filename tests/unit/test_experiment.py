@@ -68,7 +68,10 @@ def test_image_folder_source(tmp_path):
 def test_empty_video_is_a_clear_error(tmp_path):
     bad = tmp_path / "top.mp4"
     bad.write_bytes(b"")
-    with pytest.raises(Zf3dError, match="cannot read any frame"):
+    with pytest.raises(Zf3dError, match="empty file"):
+        FrameSource(bad)
+    bad.write_text("frame,x,y\n")
+    with pytest.raises(Zf3dError, match="not a video FFmpeg can open"):
         FrameSource(bad)
 
 

@@ -98,13 +98,21 @@ class FrameSource:
             self.size = (first.shape[1], first.shape[0])
         elif self.path.is_file():
             self._files = None
+            if self.path.stat().st_size == 0:
+                raise Zf3dError(f"{self.path}: empty file (0 bytes); copy the recording again")
             cap = cv2.VideoCapture(str(self.path))
-            ok, frame = cap.read() if cap.isOpened() else (False, None)
+            opened = cap.isOpened()
+            ok, frame = cap.read() if opened else (False, None)
             if not ok:
                 cap.release()
+                what = (
+                    "no frame decodes (truncated, or an unsupported codec)"
+                    if opened
+                    else ("not a video FFmpeg can open (another format, or damaged or truncated)")
+                )
                 raise Zf3dError(
-                    f"{self.path}: cannot read any frame (empty, truncated or an unsupported "
-                    "codec); re-encode it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4"
+                    f"{self.path}: {what}; copy it again, or re-encode it, e.g. "
+                    "ffmpeg -i IN -c:v libx264 OUT.mp4"
                 )
             fps = cap.get(cv2.CAP_PROP_FPS)
             self.fps = float(fps) if fps and np.isfinite(fps) and fps > 0 else None
