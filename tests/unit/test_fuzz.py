@@ -385,10 +385,15 @@ def _check_group(group: CameraGroup) -> None:
 @example(data=_dump({**CALIB, "cameras": {"top": {**CALIB["cameras"]["top"], "dist": [1, 2]}}}))
 @example(data=_dump({**CALIB, "metadata": [1, 2]}))  # was accepted, breaks {**metadata}
 def test_calibration_yaml(data):
+    _camera_file(data, "calibration.yaml", read_calibration)
+
+
+def _camera_file(data: bytes, name: str, reader) -> None:
+    """Write ``data`` as ``name``, read it with ``reader``: a valid group or a clean error."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "calibration.yaml"
+        path = Path(tmp) / name
         path.write_bytes(data)
-        group = _parse(lambda: read_calibration(path), path)
+        group = _parse(lambda: reader(path), path)
         if group is not None:
             _check_group(group)
 
@@ -449,12 +454,7 @@ def toml_texts(draw):
 @example(data=b"a = " + b"[" * 3000)  # was RecursionError
 @example(data=("metadata = 5\n" + TOML_TEXT.replace("[metadata]", "")).encode())  # TypeError
 def test_anipose_toml(data):
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "calibration.toml"
-        path.write_bytes(data)
-        group = _parse(lambda: read_anipose_toml(path), path)
-        if group is not None:
-            _check_group(group)
+    _camera_file(data, "calibration.toml", read_anipose_toml)
 
 
 # -- detections/<view>.csv --------------------------------------------------------------------
