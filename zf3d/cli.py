@@ -274,7 +274,10 @@ def cmd_track2d(a) -> None:
         # One view: the particle filter links the detections (point likelihood).
         t0 = time.perf_counter()
         shape = None if size is None else (size[1], size[0])
-        tracks = track2d.track_detections(det, exp.fish, _params(a.params), shape=shape)
+        try:
+            tracks = track2d.track_detections(det, exp.fish, _params(a.params), shape=shape)
+        except Zf3dError as err:
+            raise Zf3dError(f"{exp.detections(a.view)}: {err}") from err
         write_table(tracks, out)
         n_t = int(det["frame"].max()) + 1
         log.info(

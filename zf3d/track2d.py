@@ -114,6 +114,7 @@ ANNEAL_DEG = 6.0  # orientation jitter of a redrawn particle, deg
 CHUNK_OVERLAP = 60  # frames shared by consecutive chunks, where their ids are matched
 SPLIT_AREA_RATIO = 1.5  # blobs this many single-fish areas large are tried for a split
 BLANK_RANGE = 8  # grey levels: sampled frames spanning fewer are blank (no fish to see)
+MAX_IMAGE_PX = 32768  # no camera image is wider or taller
 MAX_FOREGROUND = 0.5  # a frame with more of its pixels foreground than this shows no fish
 
 
@@ -1422,6 +1423,12 @@ def track_detections(
             int(np.ceil(det["y"].max() + margin)),
             int(np.ceil(det["x"].max() + margin)),
         )
+        if max(shape) > MAX_IMAGE_PX:
+            # the label image per frame would be this large: a unit or column mix-up
+            raise Zf3dError(
+                f"detections reach x = {det['x'].max():g}, y = {det['y'].max():g} px, beyond "
+                f"any camera image ({MAX_IMAGE_PX} px); give x, y in px of the view's image"
+            )
     rng = np.random.default_rng(int(p["seed"]))
     tracker = ParticleTracker(n_fish, p, rng)
     obs = detection_observations(det, shape, float(p["detection_size_px"]))

@@ -475,3 +475,10 @@ def test_motion_parameters_per_fish():
     assert abs(along[1] - np.hypot(5.0, 0.5)) < 0.3
     with pytest.raises(Zf3dError, match="per_fish"):
         params_with_defaults({"per_fish": {0: {"speed": 3}}})
+
+
+def test_track_detections_refuses_coordinates_beyond_any_image():
+    # without an image size the label image spans the detections: x = 1e6 px is a mix-up
+    det = pd.DataFrame({"frame": [0, 1], "x": [10.0, 1e6], "y": [10.0, 12.0]})
+    with pytest.raises(Zf3dError, match="beyond any camera image"):
+        track_detections(det, 1, {})
