@@ -705,6 +705,7 @@ def cmd_run(a) -> None:
             "repository with pip install -e ."
         )
     out = Path(a.out).resolve()
+    configfile = ["--configfile", str(Path(a.configfile).resolve())] if a.configfile else []
     cmd = [
         sys.executable,
         "-m",
@@ -713,12 +714,12 @@ def cmd_run(a) -> None:
         str(snakefile),
         "--cores",
         str(a.cores),
+        "--rerun-incomplete",  # a run killed half-way resumes
+        *configfile,
         "--config",
         f"experiments={exp.root}",
         f"outdir={out}",
     ]
-    if a.configfile:
-        cmd[4:4] = ["--configfile", str(Path(a.configfile).resolve())]
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     log.info("running: %s", " ".join(cmd))

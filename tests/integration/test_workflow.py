@@ -127,8 +127,11 @@ def test_zf3d_run_writes_the_contract_into_out(tmp_path):
         tmp_path / "m2", fish=2, frames=40, mono=True, seed=5, image_size=(480, 384), n_boards=5
     )
     out = tmp_path / "custom_out"
+    cfg = tmp_path / "more.yaml"
+    cfg.write_text("overlay:\n  enabled: true\n")  # seen in the outputs: the file was used
+    cmd = [sys.executable, "-m", "zf3d", "run", str(exp), "--out", str(out)]
     proc = subprocess.run(
-        [sys.executable, "-m", "zf3d", "run", str(exp), "--out", str(out)],
+        [*cmd, "--configfile", str(cfg)],
         env=_env(),
         capture_output=True,
         text=True,
@@ -136,6 +139,7 @@ def test_zf3d_run_writes_the_contract_into_out(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (out / "tracks2d" / "top.csv").is_file() and (out / "summary.csv").is_file()
+    assert (out / "overlay" / "top.mp4").is_file()
 
 
 def test_snakemake_lint_is_clean(tmp_path):
