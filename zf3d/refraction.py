@@ -123,7 +123,8 @@ class Interface:
         except (TypeError, ValueError) as exc:
             raise Zf3dError(f"{where}: invalid interface ({exc})") from exc
         except Zf3dError as exc:
-            raise Zf3dError(f"{where}: {exc}") from exc
+            # the checks in __post_init__ say "interface: ...": name where it was read instead
+            raise Zf3dError(f"{where}: {str(exc).removeprefix('interface: ')}") from exc
 
 
 def refract(d: np.ndarray, normal: np.ndarray, n1: float, n2: float) -> np.ndarray:
