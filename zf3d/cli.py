@@ -172,7 +172,7 @@ def cmd_calibrate(a) -> None:
     from zf3d import calibrate
     from zf3d.io.calibration import write_calibration
     from zf3d.io.experiment import load_experiment
-    from zf3d.io.tables import write_table
+    from zf3d.io.tables import atomic_path, write_table
 
     exp = load_experiment(a.experiment)
     out = Path(a.out)
@@ -215,7 +215,8 @@ def cmd_calibrate(a) -> None:
         log.info("difference to %s:\n%s", a.compare, table.round(3).to_string(index=False))
         write_table(table, out / "calibration_compare.csv")
     if result is not None:
-        calibrate.qc_figure(result, out / "calibration_qc.png")
+        with atomic_path(out / "calibration_qc.png") as tmp:
+            calibrate.qc_figure(result, tmp)
     else:
         _placeholder_qc(out / "calibration_qc.png", f"calibration taken from {given}")
     write_calibration(group, out / "calibration.yaml", extra=extra)
