@@ -39,10 +39,16 @@ def why_not() -> str | None:
     return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _free_ports(n: int) -> list[int]:
+    """``n`` distinct free TCP ports on localhost (all bound at once, so never the same)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def _mem_mb() -> int:
@@ -70,7 +76,7 @@ class LocalSlurm:
         self.env = dict(os.environ, SLURM_CONF=str(self.conf))
         self.env["PATH"] = f"{self.env.get('PATH', '')}{os.pathsep}/usr/sbin"
         self._pidfiles: list[Path] = []
-        self._ctld_port = _free_port()
+        self._ctld_port, self._slurmd_port = _free_ports(2)
 
     def _write_conf(self) -> None:
         r = self.root
@@ -82,7 +88,7 @@ SlurmctldHost={self.host}(127.0.0.1)
 SlurmUser=root
 SlurmdUser=root
 SlurmctldPort={self._ctld_port}
-SlurmdPort={_free_port()}
+SlurmdPort={self._slurmd_port}
 AuthType=auth/munge
 SlurmctldParameters=enable_configless
 StateSaveLocation={r}/state
