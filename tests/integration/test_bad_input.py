@@ -72,6 +72,19 @@ def truncated(exp):
     v.write_bytes(v.read_bytes()[:20000])
 
 
+def truncated_avi(exp):
+    # an AVI cut short still opens, its header listing all 60 frames; 36 decode
+    mp4 = exp / "videos" / "top.mp4"
+    avi = exp / "videos" / "top.avi"
+    frames = _frames(mp4)
+    out = cv2.VideoWriter(str(avi), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (480, 384))
+    for f in frames:
+        out.write(f)
+    out.release()
+    mp4.unlink()
+    avi.write_bytes(avi.read_bytes()[: int(0.6 * avi.stat().st_size)])
+
+
 def zero_byte(exp):
     (exp / "videos" / "top.mp4").write_bytes(b"")
 
@@ -142,6 +155,7 @@ def detection_outside_image(exp):
 # case -> (base experiment, how to break it, the stage that meets it, what the line names)
 CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
     "truncated video": ("mono", truncated, "track2d", ["videos/top.mp4", "re-encode"]),
+    "truncated AVI": ("mono", truncated_avi, "track2d", ["videos/top.avi", "of the 60 frames"]),
     "zero-byte video": ("mono", zero_byte, "track2d", ["videos/top.mp4", "0 bytes"]),
     "not a video": ("mono", not_a_video, "track2d", ["videos/top.mp4", "not a video"]),
     "views of different length": (

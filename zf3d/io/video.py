@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 import queue
 import threading
 from collections.abc import Iterator
@@ -14,6 +15,9 @@ import numpy as np
 from zf3d.errors import Zf3dError
 from zf3d.io.experiment import image_files
 
+log = logging.getLogger(__name__)
+HEADER_SLACK = 2  # frames a container header may overstate its video by (warning only)
+HEADER_SLACK_FRACTION = 0.001  # ... or this fraction of them, if more
 PREFETCH_FRAMES = 8  # frames decoded ahead in a thread (OpenCV releases the GIL)
 SEEK_MIN_GAP = 250  # sample(): seek rather than decode through gaps longer than this
 
@@ -89,6 +93,7 @@ class FrameSource:
         self.path = Path(path)
         self.fps: float | None = None
         self.offset = 0
+        self._header_frames: int | None = None  # a video's frame count from its container
         if self.path.is_dir():
             self._files = image_files(self.path)
             if not self._files:
@@ -123,7 +128,7 @@ class FrameSource:
             if n <= 0:
                 self.n_frames = np.iinfo(np.int64).max  # read to the end to count
                 n = sum(1 for _ in self)
-            self.n_frames = n
+            self.n_frames = self._header_frames = n
         else:
             raise Zf3dError(f"{self.path}: video not found")
 
@@ -179,16 +184,36 @@ class FrameSource:
             return
         cap = cv2.VideoCapture(str(self.path))
         try:
-            for _ in range(start):
+            for i in range(start):
                 if not cap.grab():
+                    self._ended_early(i)
                     return
-            for _ in range(start, stop):
+            for i in range(start, stop):
                 ok, frame = cap.read()
                 if not ok:
-                    break
+                    self._ended_early(i)
+                    return
                 yield frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         finally:
             cap.release()
+
+    def _ended_early(self, decoded: int) -> None:
+        """Decoding stopped after ``decoded`` frames of the file, before its header's count.
+
+        Headers may overstate by a frame or two (a warning); more is a truncated or damaged
+        file, which would otherwise be tracked silently short (an error).
+        """
+        n = self._header_frames
+        if n is None or decoded >= n:  # counting by decoding, or a header that understates
+            return
+        if n - decoded <= max(HEADER_SLACK, HEADER_SLACK_FRACTION * n):
+            log.warning("%s: %d of the %d frames its header lists decode", self.path, decoded, n)
+            return
+        raise Zf3dError(
+            f"{self.path}: only {decoded} of the {n} frames its header lists decode (truncated "
+            "or damaged); copy it again, or re-encode it, e.g. ffmpeg -i IN -c:v libx264 "
+            "OUT.mp4, which keeps the frames that decode"
+        )
 
     def sample(self, n: int) -> np.ndarray:
         """``n`` frames evenly spaced over the source, shape (n, height, width) uint8."""
