@@ -67,6 +67,7 @@ properties:
       fit_motion: {type: boolean, default: false, description: "Track twice: fit sigma_v, the turning sigmas and d to the first pass's confident segments (zf3d fit-motion, paper 4.1) and track again with them. Stitched IDF1, mean over 4 seeds, with the head / bend model (2026-12-12): FastTrack 0.865 -> 0.886 (reference gaps ignored 0.915 -> 0.944), synthetic 5 fish 0.998 -> 0.996; costs a second pass (docs/benchmarks.md)."}
       chunk_frames: {type: integer, minimum: 0, default: 0, description: "Track videos longer than this in overlapping chunks (memory bounded by the chunk; chunks run in parallel with workers > 1); 0 = one pass."}
       workers: {type: integer, minimum: 1, default: 1, description: "Processes for chunked tracking; also the rule's threads."}
+      chunk_jobs: {type: boolean, default: false, description: "Track each chunk of chunk_frames as its own Snakemake job (cluster jobs for one long recording), then join them; the same tracks as in one job. Not with fit_motion."}
       split_blobs: {type: boolean, default: false, description: "Split a blob of touching fish at higher contrast thresholds into one piece per dark body core (helps top views of fish that touch by their fins, e.g. FastTrack; hurts side views where fish lie across each other: see docs/benchmarks.md)."}
       stitch:
         type: object

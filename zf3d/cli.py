@@ -23,7 +23,6 @@ from zf3d import __version__
 from zf3d.errors import Zf3dError
 
 log = logging.getLogger("zf3d")
-FPS_TOLERANCE = 0.001  # relative: container rates of one camera model agree closer than this
 
 
 # -- helpers --------------------------------------------------------------------------------
@@ -71,66 +70,16 @@ def _fps(exp, sources) -> float:
     )
 
 
-def _view_sources(exp) -> dict:
-    """The video of every view, as a frame source over the instants all views share.
-
-    ``frame_offset: {VIEW: N}`` in experiment.yaml says that frame N of VIEW's video is the
-    experiment's frame 0 (its camera started N frames early); the views are then tracked
-    over the frames they have in common. Without offsets the videos must be synchronised:
-    same frame count and rate.
-
-    Returns
-    -------
-    dict
-        View name -> :class:`zf3d.io.video.FrameSource` window, frame 0 = the experiment's.
-    """
-    from zf3d.io.video import FrameSource
-
-    yml = exp.root / "experiment.yaml"
-    srcs = {v: FrameSource(exp.video(v)) for v in exp.views if exp.video(v) is not None}
-    offsets = {v: 0 for v in srcs} | dict(exp.config.get("frame_offset") or {})
-    for v, o in offsets.items():
-        if v not in srcs:
-            have = ", ".join(srcs) or "none"
-            raise Zf3dError(
-                f"{yml}: frame_offset names {v!r}, not a view with a video ({have}); "
-                "remove it or fix the name"
-            )
-        if not 0 <= o < srcs[v].n_frames:
-            raise Zf3dError(
-                f"{yml}: frame_offset {v}: {o} is outside the video's {srcs[v].n_frames} "
-                f"frames ({srcs[v].path})"
-            )
-    rates = [s.fps for s in srcs.values() if s.fps]
-    if rates and max(rates) > min(rates) * (1 + FPS_TOLERANCE):
-        desc = ", ".join(f"{s.path.name}: {s.fps:g}" for s in srcs.values() if s.fps)
-        raise Zf3dError(
-            f"{exp.root / 'videos'}: views have different frame rates ({desc} frames/s); "
-            "record the views at one frame rate, or resample one, e.g. ffmpeg -i IN -r 30 OUT"
-        )
-    lengths = {v: s.n_frames - offsets[v] for v, s in srcs.items()}
-    if len(set(lengths.values())) > 1 and not any(offsets.values()):
-        desc = ", ".join(f"{s.path.name}: {s.n_frames}" for s in srcs.values())
-        raise Zf3dError(
-            f"{exp.root / 'videos'}: views have different frame counts ({desc}); the views "
-            "must be synchronised recordings, or give the known offset in experiment.yaml, "
-            "e.g. frame_offset: {front: 12}"
-        )
-    n = min(lengths.values(), default=0)
-    if len(set(lengths.values())) > 1:
-        log.info("views with frame offsets %s: the %d frames they share", offsets, n)
-    return {v: s.window(offsets[v], offsets[v] + n) for v, s in srcs.items()}
-
-
 # -- subcommands ----------------------------------------------------------------------------
 def cmd_check(a) -> None:
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import atomic_path
+    from zf3d.io.video import view_sources
     from zf3d.workflow import check_calibration
 
     exp = load_experiment(a.experiment)
     check_calibration(exp)
-    sources = _view_sources(exp)
+    sources = view_sources(exp)
     views = {}
     for v in exp.views:
         if v not in sources:
@@ -257,7 +206,9 @@ def _placeholder_qc(path: Path, text: str) -> None:
 def cmd_track2d(a) -> None:
     from zf3d import track2d
     from zf3d.io.experiment import load_experiment
-    from zf3d.io.tables import read_detections, write_table
+    from zf3d.io.tables import TRACKS2D_COLUMNS, read_detections, read_table, write_table
+    from zf3d.io.video import view_sources
+    from zf3d.workflow import chunk_table
 
     exp = load_experiment(a.experiment)
     if a.view not in exp.views:
@@ -291,33 +242,38 @@ def cmd_track2d(a) -> None:
             out,
         )
         return
-    src = _view_sources(exp)[a.view]
-    t0 = time.perf_counter()
     params = _params(a.params)
+    if a.join:  # chunks tracked as separate jobs: join them into the view's table
+        tables = [read_table(c, TRACKS2D_COLUMNS) for c in a.join]
+        write_table(track2d.join_chunk_tables(tables, params), out)
+        log.info("%s: %d chunks joined and stitched -> %s", a.view, len(tables), out)
+        return
+    src = view_sources(exp)[a.view]
+    t0 = time.perf_counter()
     if a.workers is not None:
         params["workers"] = a.workers
+    if a.chunk is not None:
+        out = chunk_table(a.out, a.view, a.chunk)
     try:
-        tracks = track2d.track_source(src, exp.fish, params)
+        if a.chunk is None:
+            tracks = track2d.track_source(src, exp.fish, params)
+        else:
+            tracks = track2d.track_source_chunk(src, exp.fish, params, a.chunk)
     except Zf3dError as err:
         if str(err).startswith(str(path)):
             raise
         raise Zf3dError(f"{path}: {err}") from err
     dt = time.perf_counter() - t0
     write_table(tracks, out)
-    log.info(
-        "%s: %d frames, %d fish, %.1f frames/s -> %s",
-        a.view,
-        src.n_frames,
-        exp.fish,
-        src.n_frames / dt,
-        out,
-    )
+    n = tracks["frame"].nunique()
+    log.info("%s: %d frames, %d fish, %.1f frames/s -> %s", a.view, n, exp.fish, n / dt, out)
 
 
 def cmd_overlay(a) -> None:
     from zf3d import overlay
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import read_table
+    from zf3d.io.video import view_sources
 
     exp = load_experiment(a.experiment)
     if a.view not in exp.views:
@@ -329,7 +285,7 @@ def cmd_overlay(a) -> None:
             f"({exp.detections(a.view)}), no video to draw on; add videos/{a.view}.mp4"
         )
     tracks = read_table(a.tracks2d, overlay.REQUIRED_COLUMNS)
-    src = _view_sources(exp)[a.view]
+    src = view_sources(exp)[a.view]
     t0 = time.perf_counter()
     res = overlay.write_overlay(
         src,
@@ -434,11 +390,12 @@ def cmd_export(a) -> None:
         read_table,
         write_table,
     )
+    from zf3d.io.video import view_sources
 
     p = _params(a.params)
     exp = load_experiment(a.experiment)
     out = Path(a.out)
-    sources = list(_view_sources(exp).values())
+    sources = list(view_sources(exp).values())
     fps = _fps(exp, sources)
     n_frames = max((s.n_frames for s in sources), default=0)
     from zf3d.workflow import Target
@@ -804,6 +761,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers",
         type=int,
         help="processes for chunked tracking (overrides track2d.workers; needs chunk_frames)",
+    )
+    p.add_argument(
+        "--chunk",
+        type=int,
+        help="track only chunk K of chunk_frames (a cluster job) -> OUT/tracks2d/chunks/VIEW.K.csv",
+    )
+    p.add_argument(
+        "--join",
+        nargs="+",
+        metavar="CHUNK_CSV",
+        help="join the chunks' tables (in order) and stitch them -> OUT/tracks2d/VIEW.csv",
     )
 
     p = stage(

@@ -71,6 +71,7 @@ DEFAULTS: dict = {
     "detection_size_px": 12.0,
     "chunk_frames": 0,
     "workers": 1,
+    "chunk_jobs": False,  # the workflow: one Snakemake job per chunk (zf3d.workflow.Target)
     "fit_motion": False,
     "per_fish": {},
     "stitch": dict(stitching.DEFAULTS),
@@ -1494,6 +1495,80 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     p = params_with_defaults(params)
     if p["fit_motion"]:
         return _track_fitted(source, n_fish, p)
+    p, background = _source_background(source, p)
+    n = len(source)
+    spans = chunk_spans(n, int(p["chunk_frames"]))
+    if len(spans) == 1:
+        rng = np.random.default_rng(int(p["seed"]))
+        return track(iter(source), n_fish, p, rng, background=background, n_frames=n)
+    jobs = [_chunk_job(source, spans, k, n_fish, p, background) for k in range(len(spans))]
+    log.info(
+        "%s: %d frames in %d chunks of about %d frames, %d worker(s)",
+        source.path,
+        n,
+        len(jobs),
+        int(p["chunk_frames"]),
+        int(p["workers"]),
+    )
+    if int(p["workers"]) > 1:
+        with ProcessPoolExecutor(max_workers=int(p["workers"])) as pool:
+            tables = list(pool.map(_track_chunk, jobs))
+    else:
+        tables = [_track_chunk(j) for j in jobs]
+    return join_chunk_tables(tables, p)
+
+
+def chunk_spans(n_frames: int, chunk_frames: int) -> list[tuple[int, int]]:
+    """The frame spans ``(start, stop)`` of a video tracked in chunks.
+
+    Chunks start every ``chunk_frames`` frames and run :data:`CHUNK_OVERLAP` frames into
+    the next one; a short tail joins the last chunk. ``chunk_frames`` 0, or a video not
+    longer than one chunk and its overlap, is one span.
+    """
+    if chunk_frames <= 0 or n_frames <= chunk_frames + CHUNK_OVERLAP:
+        return [(0, n_frames)]
+    starts = list(range(0, n_frames, chunk_frames))
+    if n_frames - starts[-1] < chunk_frames // 2:  # no short tail: the last chunk runs on
+        starts.pop()
+    last = len(starts) - 1
+    return [
+        (s, n_frames if k == last else min(s + chunk_frames + CHUNK_OVERLAP, n_frames))
+        for k, s in enumerate(starts)
+    ]
+
+
+def track_source_chunk(source, n_fish: int, params: dict, k: int) -> pd.DataFrame:
+    """Chunk ``k`` of :func:`chunk_spans` of a source, as :func:`track_source` tracks it.
+
+    For a cluster: each chunk is its own job, and :func:`join_chunk_tables` of all the
+    chunks' tables equals :func:`track_source` with the same ``chunk_frames``.
+
+    Returns
+    -------
+    DataFrame
+        As :func:`track`, with the video's frame numbers, not stitched.
+    """
+    p = params_with_defaults(params)
+    if p["fit_motion"]:
+        raise Zf3dError("track2d.fit_motion needs the whole video: not with chunk jobs")
+    p, background = _source_background(source, p)
+    spans = chunk_spans(len(source), int(p["chunk_frames"]))
+    if not 0 <= k < len(spans):
+        raise Zf3dError(f"{source.path}: no chunk {k}; the video has {len(spans)} chunk(s)")
+    return _track_chunk(_chunk_job(source, spans, k, n_fish, p, background))
+
+
+def join_chunk_tables(tables: list[pd.DataFrame], params: dict) -> pd.DataFrame:
+    """Join the chunks' tables in their overlaps, then stitch once over the whole video."""
+    p = params_with_defaults(params)
+    df = stitching.join_chunks(tables)
+    if p["stitch"]["enabled"]:
+        df = stitching.stitch(df, p["stitch"])
+    return df
+
+
+def _source_background(source, p: dict) -> tuple[dict, np.ndarray]:
+    """The background of a source (median of its sample) and the polarity, if "auto"."""
     sample = source.sample(int(p["background_frames"]))
     lo, hi = int(sample.min()), int(sample.max())
     if hi - lo < BLANK_RANGE:
@@ -1503,42 +1578,16 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
         )
     background = estimate_background(sample)
     if p["polarity"] == "auto":
-        p["polarity"] = polarity(sample, background)
+        p = {**p, "polarity": polarity(sample, background)}
         log.info("%s: fish polarity %s", source.path, p["polarity"])
-    n = len(source)
-    size = int(p["chunk_frames"])
-    if size <= 0 or n <= size + CHUNK_OVERLAP:
-        rng = np.random.default_rng(int(p["seed"]))
-        return track(iter(source), n_fish, p, rng, background=background, n_frames=n)
-    starts = list(range(0, n, size))
-    if n - starts[-1] < size // 2:  # no short tail chunk: the previous one runs to the end
-        starts.pop()
-    spans = [
-        (s, n if k == len(starts) - 1 else min(s + size + CHUNK_OVERLAP, n))
-        for k, s in enumerate(starts)
-    ]
-    chunk_p = {**p, "stitch": {**p["stitch"], "enabled": False}}
-    jobs = [
-        (source, s, e, n_fish, {**chunk_p, "seed": int(p["seed"]) + k}, background)
-        for k, (s, e) in enumerate(spans)
-    ]
-    log.info(
-        "%s: %d frames in %d chunks of about %d frames, %d worker(s)",
-        source.path,
-        n,
-        len(jobs),
-        size,
-        int(p["workers"]),
-    )
-    if int(p["workers"]) > 1:
-        with ProcessPoolExecutor(max_workers=int(p["workers"])) as pool:
-            tables = list(pool.map(_track_chunk, jobs))
-    else:
-        tables = [_track_chunk(j) for j in jobs]
-    df = stitching.join_chunks(tables)
-    if p["stitch"]["enabled"]:
-        df = stitching.stitch(df, p["stitch"])
-    return df
+    return p, background
+
+
+def _chunk_job(source, spans, k: int, n_fish: int, p: dict, background) -> tuple:
+    # chunk k: its own seed, no stitching (that runs once on the joined table)
+    chunk_p = {**p, "seed": int(p["seed"]) + k, "stitch": {**p["stitch"], "enabled": False}}
+    start, stop = spans[k]
+    return (source, start, stop, n_fish, chunk_p, background)
 
 
 def _track_fitted(source, n_fish: int, p: dict) -> pd.DataFrame:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,10 +21,24 @@ class Target:
     exp: Experiment
     out: str
     overlay: bool = False  # config overlay.enabled: overlay videos of the views
+    chunk_frames: int = 0  # > 0: track2d.chunk_jobs, each chunk of a video its own job
 
     @property
     def root(self) -> Path:
         return self.exp.root
+
+    def track2d_chunks(self, view: str) -> list[str]:
+        """The chunk tables tracked as separate jobs for ``view`` (none: one job)."""
+        if self.chunk_frames <= 0 or self.exp.video(view) is None:
+            return []
+        from zf3d.io.video import view_sources
+        from zf3d.track2d import chunk_spans
+
+        n = len(view_sources(self.exp)[view])
+        spans = chunk_spans(n, self.chunk_frames)
+        if len(spans) == 1:
+            return []
+        return [str(chunk_table(self.out, view, k)) for k in range(len(spans))]
 
     @property
     def has_gt3d(self) -> bool:
@@ -111,6 +126,11 @@ class Unloadable:
         return [f"{self.out}/check.yaml"]
 
 
+def chunk_table(out: str | Path, view: str, k: int) -> Path:
+    """Where the job of chunk ``k`` of ``view`` writes its tracks."""
+    return Path(out) / "tracks2d" / "chunks" / f"{view}.{k}.csv"
+
+
 def check_calibration(exp: Experiment) -> None:
     """A stereo experiment needs its cameras calibrated: board images or a calibration.
 
@@ -139,6 +159,13 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
     """
     roots = find_experiments(config["experiments"])
     overlay = bool(config.get("overlay", {}).get("enabled", False))
+    t2d = config.get("track2d", {})
+    chunk_frames = int(t2d.get("chunk_frames", 0)) if t2d.get("chunk_jobs") else 0
+    if chunk_frames and t2d.get("fit_motion"):
+        raise Zf3dError(
+            "config: track2d.chunk_jobs and track2d.fit_motion exclude each other (the motion "
+            "fit needs the whole video); set one of them to false"
+        )
     if config.get("outdir"):
         if len(roots) != 1:
             raise ValueError("outdir is only for a single experiment")
@@ -151,7 +178,7 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
         try:
             exp = load_experiment(root)
             check_calibration(exp)
-            tgts[out] = Target(exp, out, overlay)
+            tgts[out] = Target(exp, out, overlay, chunk_frames)
         except Zf3dError as err:
             tgts[out] = Unloadable(Path(root), out, str(err))
     return tgts
@@ -160,6 +187,11 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
 def out_regex(tgts: dict[str, Target]) -> str:
     """Wildcard constraint matching exactly the known output folders."""
     return "|".join(re.escape(o) for o in tgts) or "(?!)"
+
+
+def join_arg(chunks: list[str]) -> str:
+    """``--join`` and the chunk tables, quoted for the shell ("" without chunks)."""
+    return " ".join(["--join", *map(shlex.quote, chunks)]) if chunks else ""
 
 
 def json_arg(section) -> str:

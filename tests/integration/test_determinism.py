@@ -122,6 +122,23 @@ def test_same_input_and_seed_give_identical_outputs_on_one_and_two_cores(two_run
     assert not diff, f"--cores 2 vs --cores 1: differing outputs {diff}"
 
 
+def test_chunks_as_separate_jobs_give_the_same_outputs(two_runs, tmp_path):
+    """``track2d.chunk_jobs``: each chunk of a view is its own Snakemake job (on a cluster,
+    one long recording in parallel), then one job joins them: the same bytes as the chunks
+    tracked inside one job."""
+    override = tmp_path / "chunk_jobs.json"
+    override.write_text(json.dumps({"track2d": {**CHUNKED["track2d"], "chunk_jobs": True}}))
+    results = tmp_path / "results"
+    proc = run_snakemake(tmp_path, two_runs["exp"], results, "--configfile", str(override))
+    jobs = re.findall(r"^\s*track2d_chunk\s+(\d+)$", proc.stdout + proc.stderr, re.M)
+    assert jobs == ["6"], (proc.stdout + proc.stderr)[-3000:]  # 3 chunks x 2 views
+    assert not (results / "exp" / "tracks2d" / "chunks").exists() or not any(
+        (results / "exp" / "tracks2d" / "chunks").iterdir()
+    ), "the chunk tables are temporary"
+    diff = differences(output_hashes(two_runs["a"]), output_hashes(results / "exp"))
+    assert not diff, f"chunk jobs vs chunks in one job: differing outputs {diff}"
+
+
 def test_track2d_one_and_two_workers_write_identical_bytes(tmp_path):
     exp = make_experiment(
         tmp_path / "exp5", fish=5, frames=200, seed=12, image_size=(480, 384), n_boards=0

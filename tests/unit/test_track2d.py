@@ -482,3 +482,12 @@ def test_track_detections_refuses_coordinates_beyond_any_image():
     det = pd.DataFrame({"frame": [0, 1], "x": [10.0, 1e6], "y": [10.0, 12.0]})
     with pytest.raises(Zf3dError, match="beyond any camera image"):
         track_detections(det, 1, {})
+
+
+def test_chunk_spans_overlap_and_absorb_a_short_tail():
+    from zf3d.track2d import CHUNK_OVERLAP, chunk_spans
+
+    assert CHUNK_OVERLAP == 60
+    assert chunk_spans(200, 60) == [(0, 120), (60, 180), (120, 200)]  # tail of 20 joins
+    assert chunk_spans(250, 60) == [(0, 120), (60, 180), (120, 240), (180, 250)]
+    assert chunk_spans(100, 0) == [(0, 100)] and chunk_spans(110, 50) == [(0, 110)]

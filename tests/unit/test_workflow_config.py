@@ -76,3 +76,16 @@ def test_overlay_videos_are_opt_in(tmp_path):
     assert not any("/overlay/" in f for f in t.files())
     (t,) = targets({**cfg, "overlay": {"enabled": True}}).values()
     assert f"{t.out}/overlay/top.mp4" in t.files()
+
+
+def test_chunk_jobs_exclude_the_motion_fit(tmp_path):
+    from zf3d.errors import Zf3dError
+
+    _exp(tmp_path / "exps" / "a")
+    cfg = {"experiments": str(tmp_path / "exps"), "results": "res"}
+    t2d = {"chunk_frames": 100, "chunk_jobs": True, "fit_motion": True}
+    with pytest.raises(Zf3dError, match="exclude each other"):
+        targets({**cfg, "track2d": t2d})
+    # detections only: no video to cut into chunks, one job per view
+    tgt = targets({**cfg, "track2d": {**t2d, "fit_motion": False}})["res/a"]
+    assert tgt.chunk_frames == 100 and tgt.track2d_chunks("top") == []

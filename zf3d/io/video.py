@@ -16,6 +16,7 @@ from zf3d.errors import Zf3dError
 from zf3d.io.experiment import image_files
 
 log = logging.getLogger(__name__)
+FPS_TOLERANCE = 0.001  # relative: container rates of one camera model agree closer than this
 HEADER_SLACK = 2  # frames a container header may overstate its video by (warning only)
 HEADER_SLACK_FRACTION = 0.001  # ... or this fraction of them, if more
 PREFETCH_FRAMES = 8  # frames decoded ahead in a thread (OpenCV releases the GIL)
@@ -243,3 +244,63 @@ class FrameSource:
         if not out:
             raise Zf3dError(f"{self.path}: no frames could be decoded")
         return np.stack(out)
+
+
+def view_sources(exp) -> dict[str, FrameSource]:
+    """The video of every view, as a frame source over the instants all views share.
+
+    ``frame_offset: {VIEW: N}`` in experiment.yaml says that frame N of VIEW's video is the
+    experiment's frame 0 (its camera started N frames early); the views are then tracked
+    over the frames they have in common. Without offsets the videos must be synchronised:
+    same frame count and rate.
+
+    Parameters
+    ----------
+    exp : zf3d.io.experiment.Experiment
+
+    Returns
+    -------
+    dict
+        View name -> :class:`FrameSource` window (frame 0 = the experiment's), for the views
+        with a video.
+
+    Raises
+    ------
+    Zf3dError
+        Views of different frame rates, of different lengths without offsets, or a bad
+        ``frame_offset``.
+    """
+    yml = exp.root / "experiment.yaml"
+    srcs = {v: FrameSource(exp.video(v)) for v in exp.views if exp.video(v) is not None}
+    offsets = {v: 0 for v in srcs} | dict(exp.config.get("frame_offset") or {})
+    for v, o in offsets.items():
+        if v not in srcs:
+            have = ", ".join(srcs) or "none"
+            raise Zf3dError(
+                f"{yml}: frame_offset names {v!r}, not a view with a video ({have}); "
+                "remove it or fix the name"
+            )
+        if not 0 <= o < srcs[v].n_frames:
+            raise Zf3dError(
+                f"{yml}: frame_offset {v}: {o} is outside the video's {srcs[v].n_frames} "
+                f"frames ({srcs[v].path})"
+            )
+    rates = [s.fps for s in srcs.values() if s.fps]
+    if rates and max(rates) > min(rates) * (1 + FPS_TOLERANCE):
+        desc = ", ".join(f"{s.path.name}: {s.fps:g}" for s in srcs.values() if s.fps)
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: views have different frame rates ({desc} frames/s); "
+            "record the views at one frame rate, or resample one, e.g. ffmpeg -i IN -r 30 OUT"
+        )
+    lengths = {v: s.n_frames - offsets[v] for v, s in srcs.items()}
+    if len(set(lengths.values())) > 1 and not any(offsets.values()):
+        desc = ", ".join(f"{s.path.name}: {s.n_frames}" for s in srcs.values())
+        raise Zf3dError(
+            f"{exp.root / 'videos'}: views have different frame counts ({desc}); the views "
+            "must be synchronised recordings, or give the known offset in experiment.yaml, "
+            "e.g. frame_offset: {front: 12}"
+        )
+    n = min(lengths.values(), default=0)
+    if len(set(lengths.values())) > 1:
+        log.info("views with frame offsets %s: the %d frames they share", offsets, n)
+    return {v: s.window(offsets[v], offsets[v] + n) for v, s in srcs.items()}
