@@ -34,7 +34,10 @@ class Target:
         from zf3d.io.video import view_sources
         from zf3d.track2d import chunk_spans
 
-        n = len(view_sources(self.exp)[view])
+        try:
+            n = len(view_sources(self.exp)[view])
+        except Zf3dError:
+            return []  # the view's track2d job then fails with this error, on its own
         spans = chunk_spans(n, self.chunk_frames)
         if len(spans) == 1:
             return []
