@@ -8,6 +8,7 @@ properties:
   fish:
     type: integer
     minimum: 1
+    maximum: 10000  # far above any tank tracked (fish100: 100); 10**30 would only fail later
     description: Number of fish in the tank (identities are never created beyond it).
   fps:
     type: number
