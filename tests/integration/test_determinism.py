@@ -40,8 +40,8 @@ HASHED_SUFFIXES = {".csv", ".parquet", ".nc", ".yaml", ".json", ".ply"}
 #   are outside the results folder anyway).
 EXCLUDED_DIRS = {"logs"}
 
-# chunks of 30 frames (+ 60 shared with the next chunk): a 100-frame video makes 3 chunks
-CHUNKED = {"track2d": {"chunk_frames": 30, "workers": 2}}
+# chunks of 30 frames (+ 20 shared with the next chunk): a 100-frame video makes 3 chunks
+CHUNKED = {"track2d": {"chunk_frames": 30, "chunk_overlap": 20, "workers": 2}}
 
 
 def output_hashes(root: Path) -> dict[str, str]:
@@ -143,7 +143,7 @@ def test_track2d_one_and_two_workers_write_identical_bytes(tmp_path):
     exp = make_experiment(
         tmp_path / "exp5", fish=5, frames=200, seed=12, image_size=(480, 384), n_boards=0
     )
-    params = json.dumps({"chunk_frames": 60, "seed": 3})
+    params = json.dumps({"chunk_frames": 60, "chunk_overlap": 40, "seed": 3})
     digests = {}
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
@@ -158,22 +158,17 @@ def test_track2d_one_and_two_workers_write_identical_bytes(tmp_path):
     assert digests[1] == digests[2], "tracks2d/top.csv differs between --workers 1 and 2"
 
 
-def test_a_run_killed_during_tracking_resumes_to_the_same_outputs(two_runs, tmp_path):
-    """SIGKILL to the whole run (snakemake and its jobs) while the views are tracked; then
-    ``--unlock`` (the kill leaves Snakemake's lock) and the same command again."""
-    results = tmp_path / "results"
-    exp, override = two_runs["exp"], str(two_runs["override"])
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
-           "--cores", "2", "--configfile", override, "--directory", str(tmp_path),
-           "--config", f"experiments={exp}", f"results={results}"]  # fmt: skip
-    out = results / "exp"
+def _kill_while_tracking(cmd: list[str], out: Path) -> str | None:
+    """Start ``cmd``, SIGKILL its whole process group while a view is being tracked and
+    some other output is already complete; the view killed, or None if the view finished
+    between the last look and the kill (tracking a short video takes about a second)."""
 
     def tracking() -> str | None:
-        """The view being tracked while some output is already complete, if any."""
         for view in ("top", "front"):
             log = out / "logs" / f"track2d_{view}.log"
             busy = log.is_file() and "chunks of about" in log.read_text()
-            if busy and not (out / "tracks2d" / f"{view}.csv").exists() and output_hashes(out):
+            # the table is looked for last, right before the kill, to keep the race short
+            if busy and output_hashes(out) and not (out / "tracks2d" / f"{view}.csv").exists():
                 return view
         return None
 
@@ -182,10 +177,29 @@ def test_a_run_killed_during_tracking_resumes_to_the_same_outputs(two_runs, tmp_
     deadline = time.monotonic() + 300
     while (view := tracking()) is None:
         assert proc.poll() is None and time.monotonic() < deadline, "no kill point was seen"
-        time.sleep(0.05)
+        time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert not (out / "tracks2d" / f"{view}.csv").exists(), f"killed too late: {view} tracked"
+    return None if (out / "tracks2d" / f"{view}.csv").exists() else view
+
+
+def test_a_run_killed_during_tracking_resumes_to_the_same_outputs(two_runs, tmp_path):
+    """SIGKILL to the whole run (snakemake and its jobs) while the views are tracked; then
+    ``--unlock`` (the kill leaves Snakemake's lock) and the same command again."""
+    exp, override = two_runs["exp"], str(two_runs["override"])
+    # a kill that comes too late (the view done in the meantime) is tried again from
+    # scratch: the point is a kill in the middle of tracking, not the timing of one try
+    for attempt in range(5):
+        workdir = tmp_path / f"try{attempt}"
+        results = workdir / "results"
+        cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
+               "--cores", "2", "--configfile", override, "--directory", str(workdir),
+               "--config", f"experiments={exp}", f"results={results}"]  # fmt: skip
+        out = results / "exp"
+        if _kill_while_tracking(cmd, out) is not None:
+            break
+    else:
+        pytest.fail("five kills in a row came after the view was tracked")
     # what the kill left is complete (the same bytes as the uninterrupted run): outputs are
     # written under a temporary name and renamed when whole
     left = output_hashes(out)
@@ -193,6 +207,6 @@ def test_a_run_killed_during_tracking_resumes_to_the_same_outputs(two_runs, tmp_
     assert left and not [f for f in left if left[f] != ref.get(f)], left
     again = [*cmd[:3], "--unlock", *cmd[3:]]
     subprocess.run(again, env=venv_env(), check=True, capture_output=True)
-    run_snakemake(tmp_path, exp, results, "--configfile", override)
+    run_snakemake(workdir, exp, results, "--configfile", override)
     diff = differences(ref, output_hashes(out))
     assert not diff, f"resumed run differs from the uninterrupted one: {diff}"
