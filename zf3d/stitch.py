@@ -49,6 +49,7 @@ SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
 GATE_MARGIN_PX = 10.0  # slack of the speed gate, px
 CONTINUITY_PX = 3.0  # gap rows: bonus (as a distance) for keeping the previous frame's row
 DIMS = ("x", "y")  # position columns (2D tracks; 3D tracks use x, y, z)
+AGREE_PX = 1e-3  # join_chunks: two chunks agree on a frame where every fish is this close
 
 
 def params_with_defaults(params: dict | None) -> dict:
@@ -502,9 +503,14 @@ def join_chunks(chunks: list[pd.DataFrame]) -> pd.DataFrame:
 
     Consecutive chunks must share some frames. In each overlap the next chunk's ids are
     matched to the previous chunk's by a Hungarian assignment on their mean distance over
-    the shared frames; the cut is the shared frame where most fish are alone in their blob
-    in both chunks (nearest the middle of the overlap on a tie), so it rarely falls inside a
-    merge. The first chunk's ids are kept.
+    the later half of the shared frames. Where the two chunks agree on a frame (every fish
+    within :data:`AGREE_PX`), the next chunk's filter has converged to the previous one's
+    (see :class:`zf3d.track2d.ParticleTracker`) and the cut is the latest such frame (the
+    next chunk has then had the longest to converge, also in what its output does not
+    show): the joined table is what one unchunked run gives. Otherwise (logged as a
+    warning) the cut is the shared frame where most fish are alone in their blob in both
+    chunks (nearest the middle of the overlap on a tie), so it rarely falls inside a merge.
+    The first chunk's ids are kept.
 
     Parameters
     ----------
@@ -525,14 +531,15 @@ def join_chunks(chunks: list[pd.DataFrame]) -> pd.DataFrame:
     if not chunks:
         raise Zf3dError("join_chunks: no chunks")
     out = []
-    prev = chunks[0]
+    prev, lo = chunks[0], -np.inf  # the previous chunk (ids mapped) and its first frame used
     for k, nxt in enumerate(chunks[1:], start=1):
-        n_ids = prev["id"].nunique()
         full_a = prev.groupby("frame").size()
         full_b = nxt.groupby("frame").size()
         shared = np.intersect1d(
-            full_a.index[full_a == n_ids], full_b.index[full_b == nxt["id"].nunique()]
+            full_a.index[full_a == prev["id"].nunique()],
+            full_b.index[full_b == nxt["id"].nunique()],
         )
+        shared = shared[shared > lo]  # the cut must come after the previous one
         if shared.size == 0:
             raise Zf3dError(f"join_chunks: chunks {k - 1} and {k} share no frame")
         a = prev[prev["frame"].isin(shared)].sort_values(["frame", "id"])
@@ -540,23 +547,41 @@ def join_chunks(chunks: list[pd.DataFrame]) -> pd.DataFrame:
         ids_a, ids_b = np.unique(a["id"]), np.unique(b["id"])
         pa = a[["x", "y"]].to_numpy(float).reshape(shared.size, ids_a.size, 2)
         pb = b[["x", "y"]].to_numpy(float).reshape(shared.size, ids_b.size, 2)
-        cost = np.linalg.norm(pa[:, :, None] - pb[:, None, :], axis=-1).mean(axis=0)
-        ra, cb = linear_sum_assignment(cost)
+        dist = np.linalg.norm(pa[:, :, None] - pb[:, None, :], axis=-1)  # (frames, a, b)
+        ra, cb = linear_sum_assignment(dist[shared.size // 2 :].mean(axis=0))
         mapping = dict(zip(ids_b[cb].tolist(), ids_a[ra].tolist(), strict=True))
-        conf = confident(a).reshape(shared.size, -1).sum(1) + confident(b).reshape(
-            shared.size, -1
-        ).sum(1)
-        best = np.flatnonzero(conf == conf.max())
-        cut = int(shared[best[np.argmin(np.abs(best - shared.size // 2))]])
-        log.info(
-            "join_chunks: chunk %d joined at frame %d (mean id distance %.2f px)",
-            k,
-            cut,
-            float(cost[ra, cb].mean()),
-        )
-        out.append(prev[prev["frame"] < cut])
-        prev = nxt.assign(id=nxt["id"].map(mapping).to_numpy())
-        prev = prev[prev["frame"] >= cut]
-    out.append(prev)
+        agree = dist[:, ra, cb].max(axis=1) <= AGREE_PX  # (frames,) every fish agrees
+        if agree.any():
+            # the latest agreeing frame: the next chunk has had the longest to converge
+            cut = int(shared[np.flatnonzero(agree)[-1]])
+            run = int(np.argmin(agree[::-1])) if not agree.all() else agree.size
+            log.info(
+                "join_chunks: chunk %d agrees with chunk %d on %d of %d shared frames "
+                "(the last %d); joined at frame %d",
+                k,
+                k - 1,
+                int(agree.sum()),
+                shared.size,
+                run,
+                cut,
+            )
+        else:
+            conf = confident(a).reshape(shared.size, -1).sum(1) + confident(b).reshape(
+                shared.size, -1
+            ).sum(1)
+            best = np.flatnonzero(conf == conf.max())
+            cut = int(shared[best[np.argmin(np.abs(best - shared.size // 2))]])
+            log.warning(
+                "join_chunks: chunks %d and %d never agree in their %d shared frames (the "
+                "fish are never all apart there; a longer track2d.chunk_overlap helps); "
+                "joined at frame %d, where the result may differ from an unchunked run",
+                k - 1,
+                k,
+                shared.size,
+                cut,
+            )
+        out.append(prev[(prev["frame"] >= lo) & (prev["frame"] < cut)])
+        prev, lo = nxt.assign(id=nxt["id"].map(mapping).to_numpy()), cut
+    out.append(prev[prev["frame"] >= lo])
     df = pd.concat(out, ignore_index=True)
     return df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)

@@ -22,6 +22,7 @@ class Target:
     out: str
     overlay: bool = False  # config overlay.enabled: overlay videos of the views
     chunk_frames: int = 0  # > 0: track2d.chunk_jobs, each chunk of a video its own job
+    chunk_overlap: int = 300  # track2d.chunk_overlap (its schema default)
 
     @property
     def root(self) -> Path:
@@ -38,7 +39,7 @@ class Target:
             n = len(view_sources(self.exp)[view])
         except Zf3dError:
             return []  # the view's track2d job then fails with this error, on its own
-        spans = chunk_spans(n, self.chunk_frames)
+        spans = chunk_spans(n, self.chunk_frames, self.chunk_overlap)
         if len(spans) == 1:
             return []
         return [str(chunk_table(self.out, view, k)) for k in range(len(spans))]
@@ -181,7 +182,8 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
         try:
             exp = load_experiment(root)
             check_calibration(exp)
-            tgts[out] = Target(exp, out, overlay, chunk_frames)
+            overlap = int(t2d.get("chunk_overlap", Target.chunk_overlap))
+            tgts[out] = Target(exp, out, overlay, chunk_frames, overlap)
         except Zf3dError as err:
             tgts[out] = Unloadable(Path(root), out, str(err))
     return tgts

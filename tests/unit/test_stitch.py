@@ -89,6 +89,37 @@ def test_join_chunks_matches_ids_in_the_overlap():
         join_chunks([df[df.frame < 10], df[df.frame > 20]])
 
 
+def test_join_chunks_cuts_at_the_latest_frame_where_the_chunks_agree(caplog):
+    from zf3d.stitch import join_chunks
+
+    df, _ = _crossing(swap=False)
+    a = df[df.frame <= 25]
+    # the next chunk started afresh: off at first, the same as the previous one from frame
+    # 18 (its filter converged); its frames after the overlap are its own
+    b = df[df.frame >= 12].copy()
+    early = b.frame < 18
+    b.loc[early, "x"] += 3.0
+    b.loc[b.frame > 25, "y"] += 0.5  # marks rows that can only come from chunk b
+    b["id"] = 1 - b["id"]
+    with caplog.at_level("INFO", logger="zf3d.stitch"):
+        out = join_chunks([a, b])
+    assert "agrees with chunk 0 on 8 of 14 shared frames (the last 8); joined at frame 25" in (
+        caplog.text
+    )
+    # frames before 25 from chunk a, from 25 on from chunk b (with a's ids)
+    key = ["frame", "id"]
+    ref = pd.concat([a[a.frame < 25], b[b.frame >= 25].assign(id=lambda d: 1 - d["id"])])
+    pd.testing.assert_frame_equal(
+        out.sort_values(key).reset_index(drop=True)[key + ["x", "y"]],
+        ref.sort_values(key).reset_index(drop=True)[key + ["x", "y"]],
+    )
+    # chunks that never agree: joined at a confident frame, with a warning
+    b_off = b.assign(x=b["x"] + 3.0)
+    with caplog.at_level("WARNING", logger="zf3d.stitch"):
+        join_chunks([a, b_off])
+    assert "never agree in their 14 shared frames" in caplog.text
+
+
 def test_identity_decisions_score_the_kept_continuation():
     from zf3d.stitch import identity_decisions
 
