@@ -25,6 +25,7 @@ from zf3d.errors import Zf3dError
 from zf3d.track2d import (
     HEAD_MIN_STEP_PX,
     OUTPUT_COLUMNS,
+    blob_xy,
     head_direction,
     params_with_defaults,
 )
@@ -84,7 +85,7 @@ def hungarian_nn(
 
     Parameters
     ----------
-    detections : iterable of DataFrame
+    detections : iterable of BlobTable or DataFrame
         Per-frame blob tables (frame number = position in the iterable) with ``x, y``
         (px) and optionally ``major, minor`` (px) and ``angle`` (deg), e.g. from
         :func:`detect_source`.
@@ -121,11 +122,12 @@ def hungarian_nn(
     n_frames = 0
     for t, blobs in enumerate(detections):
         n_frames += 1
-        bxy = blobs[["x", "y"]].to_numpy(float) if len(blobs) else np.zeros((0, 2))
+        bxy = blob_xy(blobs) if len(blobs) else np.zeros((0, 2))
         k = len(bxy)
-        bmaj = blobs["major"].to_numpy(float) if "major" in blobs else np.full(k, np.nan)
-        bmin = blobs["minor"].to_numpy(float) if "minor" in blobs else np.full(k, np.nan)
-        bang = blobs["angle"].to_numpy(float) if "angle" in blobs else np.full(k, np.nan)
+        bmaj, bmin, bang = (
+            np.asarray(blobs[c], float) if c in blobs else np.full(k, np.nan)
+            for c in ("major", "minor", "angle")
+        )
         match = np.full(n, -1, dtype=np.int64)  # blob index per identity
         if k:
             tracks = np.flatnonzero(seen)

@@ -29,6 +29,7 @@ image frame, time in frames. ``major``/``minor`` are full axis lengths.
 
 from __future__ import annotations
 
+import collections
 import copy
 import itertools
 import logging
@@ -42,6 +43,7 @@ from tqdm import tqdm
 
 from zf3d import stitch as stitching
 from zf3d.detect import (
+    BlobTable,
     blob_table,
     contrast,
     estimate_background,
@@ -51,6 +53,12 @@ from zf3d.detect import (
     split_blobs,
 )
 from zf3d.errors import Zf3dError
+from zf3d.kernels import (
+    ellipse_cover_counts,
+    ellipse_labels,
+    joint_means,
+    label_fractions,
+)
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +78,7 @@ DEFAULTS: dict = {
     "split_blobs": False,
     "detection_size_px": 12.0,
     "chunk_frames": 0,
+    "chunk_overlap": 300,
     "workers": 1,
     "chunk_jobs": False,  # the workflow: one Snakemake job per chunk (zf3d.workflow.Target)
     "fit_motion": False,
@@ -112,7 +121,7 @@ JOINT_RESAMPLE_POWER = 0.3  # merged fish resample on weight**power (keeps the c
 JOINT_STAGES = 2  # annealing stages: redraw particles around the fit and score again
 ANNEAL_PX = 1.5  # position jitter of a redrawn particle, px
 ANNEAL_DEG = 6.0  # orientation jitter of a redrawn particle, deg
-CHUNK_OVERLAP = 60  # frames shared by consecutive chunks, where their ids are matched
+APPEARANCE_WINDOW = 20  # a fish's length / width: the mean of its last this many isolated views
 SPLIT_AREA_RATIO = 1.5  # blobs this many single-fish areas large are tried for a split
 BLANK_RANGE = 8  # grey levels: sampled frames spanning fewer are blank (no fish to see)
 MAX_IMAGE_PX = 32768  # no camera image is wider or taller
@@ -153,6 +162,7 @@ def params_with_defaults(params: dict | None) -> dict:
         ("split_blobs", isinstance(p["split_blobs"], bool), "true or false"),
         ("detection_size_px", float(p["detection_size_px"]) > 0, "> 0"),
         ("chunk_frames", int(p["chunk_frames"]) >= 0, "an integer >= 0 (0: no chunks)"),
+        ("chunk_overlap", int(p["chunk_overlap"]) >= 1, "an integer >= 1"),
         ("workers", int(p["workers"]) >= 1, "an integer >= 1"),
         ("fit_motion", isinstance(p["fit_motion"], bool), "true or false"),
         ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
@@ -161,6 +171,13 @@ def params_with_defaults(params: dict | None) -> dict:
     for key, ok, want in checks:
         if not ok:
             raise Zf3dError(f"track2d.{key} = {p[key]!r}: must be {want}")
+    if p["per_fish"] and int(p["chunk_frames"]) > 0:
+        # each chunk numbers its fish afresh, so fish id k would be another fish per chunk
+        raise Zf3dError(
+            "track2d.per_fish and track2d.chunk_frames exclude each other (each chunk numbers "
+            "its fish afresh, so per-fish parameters would reach other fish); set "
+            "chunk_frames: 0 or per_fish: {}"
+        )
     for fid, d in p["per_fish"].items():
         bad = (
             sorted(set(d) - set(MOTION_PARAM_KEYS)) if isinstance(d, dict) else ["(not a mapping)"]
@@ -333,7 +350,8 @@ def predict(
     params : dict
         ``sigma_v_px``, ``sigma_theta1_deg``, ``sigma_theta2_deg``, ``theta_mix``: scalars,
         or arrays of shape (n,) (one value per fish).
-    rng : numpy.random.Generator
+    rng : numpy.random.Generator or FishStreams
+        Every draw has the fish as its first axis.
     broad_sigma : ndarray, shape (n,), optional
         Std of a broad isotropic prior around each particle's last position, px (orientation
         std ``sigma_theta2``). Without it, only the motion model is used.
@@ -364,12 +382,11 @@ def predict(
         broad = rng.random((n, n_part)) < broad_fraction
         if broad_all is not None:
             broad |= np.asarray(broad_all, dtype=bool)[:, None]
-        if broad.any():
-            sig_p = np.broadcast_to(sig[:, None], (n, n_part))[broad]
-            nb = int(broad.sum())
-            new_pos[broad] = pos[broad] + sig_p[:, None] * rng.standard_normal((nb, 2))
-            s2_p = np.broadcast_to(s2, (n, n_part))[broad]
-            new_delta[broad] = wrap180(delta[broad] + s2_p * rng.standard_normal(nb))
+        # full-size draws (not one per broad particle): each fish's row is its own stream
+        wide_pos = pos + sig[:, None, None] * rng.standard_normal((n, n_part, 2))
+        wide_delta = wrap180(delta + s2 * rng.standard_normal((n, n_part)))
+        new_pos = np.where(broad[..., None], wide_pos, new_pos)
+        new_delta = np.where(broad, wide_delta, new_delta)
     return new_pos, new_delta
 
 
@@ -415,25 +432,18 @@ def ellipse_points(
     return out
 
 
-def pad_labels(labels: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+def pad_labels(labels: np.ndarray) -> np.ndarray:
     """A label image with a one-pixel border of background, for :func:`lookup_padded`.
 
     Parameters
     ----------
     labels : ndarray, shape (h, w), int
-    out : ndarray, shape (h + 2, w + 2), int32, optional
-        A buffer from an earlier call (its border is still 0): only the interior is
-        written, which saves zeroing a frame-sized array per frame.
 
     Returns
     -------
     ndarray, shape (h + 2, w + 2), int32
     """
-    h, w = labels.shape
-    if out is None or out.shape != (h + 2, w + 2) or out.dtype != np.int32:
-        out = np.zeros((h + 2, w + 2), dtype=np.int32)
-    out[1:-1, 1:-1] = labels
-    return out
+    return np.pad(np.asarray(labels, dtype=np.int32), 1)
 
 
 def lookup_padded(padded: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -488,30 +498,26 @@ def weigh(point_labels: np.ndarray, blob_label: np.ndarray) -> np.ndarray:
     ndarray, shape (n, P), float
         Weights in [0, 1] (unnormalised).
     """
-    blob_label = np.asarray(blob_label)
-    frac = (point_labels == blob_label[:, None, None]).mean(axis=-1)
-    return np.where(blob_label[:, None] > 0, frac, 0.0)
+    return label_fractions(point_labels, np.asarray(blob_label))
 
 
-def blob_scores(point_labels: np.ndarray, n_blobs: int) -> np.ndarray:
+def blob_scores(counts: np.ndarray, n_points: int) -> np.ndarray:
     """Score ``S[i, k]``: mean over fish ``i``'s particles of the fraction of points on blob k+1.
 
     Parameters
     ----------
-    point_labels : ndarray, shape (n, P, m), int
-    n_blobs : int
-        Blob labels are 1..n_blobs.
+    counts : ndarray, shape (n, n_blobs + 1), int
+        How many of each fish's particle points read each label (0 = background), from
+        :func:`zf3d.kernels.label_counts` or ``ellipse_labels(..., n_labels=n_blobs + 1)``.
+    n_points : int
+        Points per fish (particles x points per ellipse).
 
     Returns
     -------
     ndarray, shape (n, n_blobs), float in [0, 1]
         (The paper's summed particle weights, divided by the particle count.)
     """
-    n, n_part, m = point_labels.shape
-    fish = np.repeat(np.arange(n), n_part * m)
-    idx = fish * (n_blobs + 1) + point_labels.ravel()
-    counts = np.bincount(idx, minlength=n * (n_blobs + 1)).reshape(n, n_blobs + 1)
-    return counts[:, 1:] / float(n_part * m)
+    return np.asarray(counts)[:, 1:] / float(n_points)
 
 
 def assign_blobs(
@@ -620,6 +626,62 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
     return idx[0] if single else idx
 
 
+class FishStreams:
+    """Random draws for one frame, one stream per fish, keyed by the fish's own state.
+
+    Stream ``i`` is seeded by ``(root, frame, bits of key[i])``, so a fish's draws depend on
+    its own state and the frame only, not on its index or on the draws of other fish. Two
+    runs of the filter that reach the same fish states (as a set, in any id order) therefore
+    draw the same numbers from then on: a chunk of a long video that starts afresh
+    converges to the unchunked run once every fish has been alone in its blob for a few
+    frames (:data:`APPEARANCE_WINDOW`), instead of diverging on a different random stream.
+
+    Duck-types the two :class:`numpy.random.Generator` methods the filter uses: the first
+    axis of every ``size`` is the fish, and row ``i`` comes from stream ``i``.
+
+    Parameters
+    ----------
+    root : int
+        Root seed (from the run's seeded generator).
+    frame : int
+        Frame number in the video (>= 0).
+    keys : ndarray, shape (n, k), float64
+        Each fish's state key (e.g. last position, px, and head, deg).
+    """
+
+    def __init__(self, root: int, frame: int, keys: np.ndarray) -> None:
+        bits = np.ascontiguousarray(keys, dtype=np.float64).view(np.uint64)
+        self.gens = [
+            np.random.Generator(np.random.PCG64([int(root), int(frame), *map(int, row)]))
+            for row in bits
+        ]
+
+    def subset(self, rows: np.ndarray) -> FishStreams:
+        """The streams of fish ``rows`` (indices), in that order."""
+        out = object.__new__(FishStreams)
+        out.gens = [self.gens[int(i)] for i in rows]
+        return out
+
+    def _draw(self, method: str, size) -> np.ndarray:
+        size = (size,) if np.isscalar(size) else tuple(size)
+        if not size or size[0] != len(self.gens):
+            raise Zf3dError(f"FishStreams: first axis of {size} must be the {len(self.gens)} fish")
+        out = np.empty(size)
+        if len(size) == 1:
+            out[:] = [getattr(g, method)() for g in self.gens]
+            return out
+        # each fish's draws straight into its row (no per-fish array, no stacking)
+        for g, row in zip(self.gens, out, strict=True):
+            getattr(g, method)(out=row)
+        return out
+
+    def standard_normal(self, size) -> np.ndarray:
+        return self._draw("standard_normal", size)
+
+    def random(self, size) -> np.ndarray:
+        return self._draw("random", size)
+
+
 def split_blob(
     xs: np.ndarray,
     ys: np.ndarray,
@@ -690,29 +752,25 @@ def ellipse_cover(
     -------
     ndarray, shape ``pts.shape[:-1]``, int
     """
-    count = np.zeros(pts.shape[:-1], dtype=np.int64)
     if not len(centres):
-        return count
-    x = pts[..., 0].astype(np.float64)  # contiguous copies; the arithmetic is float64
-    y = pts[..., 1].astype(np.float64)
-    dx, dy, u, v = (np.empty_like(x) for _ in range(4))
-    for c, a, b, ang in zip(centres, major, minor, angle_deg, strict=True):
-        th = np.radians(ang)
-        cos, sin = np.cos(th), np.sin(th)
-        np.subtract(x, c[0], out=dx)
-        np.subtract(y, c[1], out=dy)
-        # u = (cos dx + sin dy) / (a / 2), v = (-sin dx + cos dy) / (b / 2), in buffers
-        np.multiply(dx, cos, out=u)
-        u += np.multiply(dy, sin, out=v)
-        u /= max(0.5 * a, 1.0)
-        np.multiply(dx, -sin, out=v)
-        v += np.multiply(dy, cos, out=dx)
-        v /= max(0.5 * b, 1.0)
-        u *= u
-        v *= v
-        u += v
-        count += u <= 1.0
-    return count
+        return np.zeros(pts.shape[:-1], dtype=np.int64)
+    if not len(centres) == len(major) == len(minor) == len(angle_deg):
+        raise Zf3dError("ellipse_cover: centres, major, minor and angle_deg differ in length")
+    cos, sin, sa, sb = _ellipse_terms(major, minor, angle_deg)
+    x, y = pts[..., 0].ravel(), pts[..., 1].ravel()
+    return ellipse_cover_counts(x, y, centres, cos, sin, sa, sb).reshape(pts.shape[:-1])
+
+
+def _ellipse_terms(major, minor, angle_deg) -> tuple[np.ndarray, ...]:
+    """cos and sin of the axis angles and the half axes (>= 1 px) of ellipses, shape (J,)
+    each; the angles one scalar at a time (a handful), as the tracks were made."""
+    th = [np.radians(ang) for ang in angle_deg]
+    return (
+        np.array([np.cos(t) for t in th], dtype=np.float64),
+        np.array([np.sin(t) for t in th], dtype=np.float64),
+        np.maximum(0.5 * np.asarray(major, dtype=np.float64), 1.0),
+        np.maximum(0.5 * np.asarray(minor, dtype=np.float64), 1.0),
+    )
 
 
 def joint_weights(
@@ -768,12 +826,11 @@ def joint_weights(
     d2 = np.radians(2.0 * delta)
     cos2, sin2 = np.cos(d2), np.sin(d2)
     powers = overlap ** np.arange(m, dtype=np.float64)  # overlap ** c by lookup, not pow
+    cos, sin, sa, sb = _ellipse_terms(major, minor, ax)
     for _ in range(max(1, rounds)):
         for i in range(m):
-            others = np.arange(m) != i
-            cover = ellipse_cover(pts[i], c[others], major[others], minor[others], ax[others])
-            val = np.where(on_blob[i], powers[cover], -outside)
-            s = sharpness * val.mean(axis=-1)
+            # mean over the points of powers[ellipses of the others covering it] or -outside
+            s = sharpness * joint_means(pts[i], on_blob[i], c, cos, sin, sa, sb, i, powers, outside)
             wi = np.exp(s - s.max())
             wi /= wi.sum()
             w[i] = wi
@@ -781,7 +838,47 @@ def joint_weights(
             # axial mean, in the particles' own head / tail convention
             mean_axis = 0.5 * np.degrees(np.arctan2(wi @ sin2[i], wi @ cos2[i]))
             ax[i] = head_direction(np.array([mean_axis]), delta[i, wi.argmax()][None])[0]
+            t = np.radians(ax[i])  # the scalar operations of _ellipse_terms
+            cos[i], sin[i] = np.cos(t), np.sin(t)
     return w, c, ax
+
+
+def blob_xy(blobs) -> np.ndarray:
+    """Blob centres of a blob table (:class:`zf3d.detect.BlobTable` or DataFrame), shape
+    (k, 2), px."""
+    return np.column_stack([np.asarray(blobs["x"], float), np.asarray(blobs["y"], float)])
+
+
+def single_fish(blobs: Iterable[BlobTable], n_fish: int) -> dict | None:
+    """A single fish's blob from a sample of frames: area (px), major and minor axes (px).
+
+    Medians over the blobs of the frames that show exactly ``n_fish`` blobs (every fish
+    alone); without such a frame, over those of the frames with the most blobs (the fewest
+    merges; this does not trust ``n_fish``, so a video with more fish than declared still
+    shows them, see :func:`check_fish_count`). Measured once per video (on the background
+    sample), so every chunk of a long video uses the same values.
+
+    Parameters
+    ----------
+    blobs : iterable of BlobTable or DataFrame
+        Each sampled frame's blob table (``area, major, minor``).
+    n_fish : int
+
+    Returns
+    -------
+    dict or None
+        ``area, major, minor``; None if no frame has a blob.
+    """
+    frames = [b for b in blobs if len(b)]
+    if not frames:
+        return None
+    counts = np.array([len(b) for b in frames])
+    want = n_fish if (counts == n_fish).any() else counts.max()
+    both = [b for b, c in zip(frames, counts, strict=True) if c == want]
+    return {
+        k: float(np.median(np.concatenate([np.asarray(b[k], float) for b in both])))
+        for k in ("area", "major", "minor")
+    }
 
 
 def allocate_fish(areas: np.ndarray, n_fish: int) -> np.ndarray:
@@ -819,20 +916,37 @@ class ParticleTracker:
     params : dict
         ``track2d`` parameters (defaults applied).
     rng : numpy.random.Generator
-        Source of every random draw.
+        Seeds the run: one root seed is drawn from it, and each frame's draws come from
+        :class:`FishStreams` keyed by that root, the frame number and each fish's state.
+    single : dict, optional
+        The video's single fish (:func:`single_fish`): its blob area sets how many fish a
+        blob holds, its axes are a fish's length and width until the fish is seen alone.
+        Without it, the area is the median over recent frames of the areas of fish alone in
+        their blobs, and the axes those of the first frame's single blobs.
+
+    Notes
+    -----
+    The filter forgets: its state after a fish has been alone in its blob for a while is a
+    function of the recent frames only (the last :attr:`HIST` positions; the length and
+    width from the last :data:`APPEARANCE_WINDOW` isolated observations), and it is
+    equivariant in the fish's order. A filter started at any frame (a chunk of a long video)
+    therefore reaches the same state as one started earlier, with its ids permuted, once
+    every fish has been observed alone long enough; from then on they agree exactly.
     """
 
     HIST = 4  # positions kept (3 steps)
 
-    def __init__(self, n_fish: int, params: dict, rng: np.random.Generator) -> None:
+    def __init__(
+        self, n_fish: int, params: dict, rng: np.random.Generator, single: dict | None = None
+    ) -> None:
         if int(n_fish) != n_fish or n_fish < 1:
             raise Zf3dError(f"n_fish = {n_fish!r}: must be a positive integer")
         self.n = int(n_fish)
         self.p = params_with_defaults(params)
-        self.rng = rng
+        self.root = int(rng.integers(2**63))
+        self.single = None if single is None else {k: float(v) for k, v in single.items()}
         self.n_part = int(self.p["particles"])
         self.unit = unit_disc_points(N_POINTS)
-        self._padded: np.ndarray | None = None  # label image buffer, reused
         # motion parameters per fish: the pooled values, overridden by per_fish entries
         self.motion = {k: np.full(self.n, float(self.p[k])) for k in MOTION_PARAM_KEYS}
         for fid, d in self.p["per_fish"].items():
@@ -842,26 +956,36 @@ class ParticleTracker:
         self.initialised = False
 
     # -- helpers
+    @property
+    def area_ref(self) -> float:
+        """A single fish's blob area, px: the video's (:func:`single_fish`), or without it
+        the median of the recent frames' isolated-fish areas."""
+        return self.single["area"] if self.single else float(np.median(self._areas))
+
     def _capacity(self, areas: np.ndarray) -> np.ndarray:
         by_area = np.maximum(1, np.floor(areas / self.area_ref + 0.3)).astype(np.int64)
         # The number of fish is known: every fish is in some blob, so the blobs share all
         # n fish in proportion to their areas, even when the area estimate says fewer.
         return np.maximum(by_area, allocate_fish(areas, self.n))
 
-    def _init(self, blobs: pd.DataFrame) -> bool:
-        areas = blobs["area"].to_numpy(float)
+    def _init(self, blobs: BlobTable | pd.DataFrame) -> bool:
+        areas = np.asarray(blobs["area"], float)
         if areas.size == 0:
             return False
-        self.area_ref = float(np.median(areas))
+        self._areas = collections.deque([float(np.median(areas))], maxlen=APPEARANCE_WINDOW)
         if self._capacity(areas).sum() < self.n:
             return False
         count = allocate_fish(areas, self.n)
         n, P = self.n, self.n_part
-        bx, by = blobs["x"].to_numpy(), blobs["y"].to_numpy()
-        bmaj, bmin, bang = (blobs[c].to_numpy(float) for c in ("major", "minor", "angle"))
+        bx, by = np.asarray(blobs["x"]), np.asarray(blobs["y"])
+        bmaj, bmin, bang = (np.asarray(blobs[c], float) for c in ("major", "minor", "angle"))
         single = count == 1
-        ref_a = float(np.median(bmaj[single])) if single.any() else float(np.median(bmaj))
-        ref_b = float(np.median(bmin[single])) if single.any() else float(np.median(bmin))
+        if self.single:
+            ref_a, ref_b = self.single["major"], self.single["minor"]
+        else:
+            ref_a = float(np.median(bmaj[single])) if single.any() else float(np.median(bmaj))
+            ref_b = float(np.median(bmin[single])) if single.any() else float(np.median(bmin))
+        self.ref_ab = np.array([ref_a, ref_b])
         xs, ys, a, b, ang = [], [], [], [], []
         for k in np.flatnonzero(count):
             c = int(count[k])
@@ -876,11 +1000,14 @@ class ParticleTracker:
         self.a = np.asarray(a, float)
         self.b = np.asarray(b, float)
         self.a_last, self.b_last = self.a.copy(), self.b.copy()
-        self.n_obs = single[np.repeat(np.flatnonzero(count), count[count > 0])].astype(float)
+        seen = single[np.repeat(np.flatnonzero(count), count[count > 0])]
+        # each fish's last APPEARANCE_WINDOW isolated observations, newest first (NaN: none)
+        self.obs_ab = np.full((n, APPEARANCE_WINDOW, 2), np.nan)
+        self.obs_ab[seen, 0] = np.stack([self.a, self.b], axis=-1)[seen]
         self.head = wrap180(np.asarray(ang, float))
         if "skew" in blobs:
-            sk = np.repeat(blobs["skew"].to_numpy(float)[count > 0], count[count > 0])
-            by_shape = shape_head(self.head, np.where(self.n_obs > 0, sk, 0.0))
+            sk = np.repeat(np.asarray(blobs["skew"], float)[count > 0], count[count > 0])
+            by_shape = shape_head(self.head, np.where(seen, sk, 0.0))
             self.head = np.where(np.isnan(by_shape), self.head, by_shape)
         self.bend = np.full(n, np.nan if "bend" not in blobs else 0.0)
         self.pos_hist = np.repeat(est[:, None, :], self.HIST, axis=1)  # (n, H, 2), [0] newest
@@ -894,11 +1021,9 @@ class ParticleTracker:
         log.info("initialised %d fish on %d blobs", n, int((count > 0).sum()))
         return True
 
-    def _out_init(self, blobs: pd.DataFrame) -> dict:
+    def _out_init(self, blobs: BlobTable | pd.DataFrame) -> dict:
         # the initial frame: report the placement directly
-        d = np.linalg.norm(
-            self.pos_hist[:, 0, None, :] - blobs[["x", "y"]].to_numpy()[None], axis=-1
-        )
+        d = np.linalg.norm(self.pos_hist[:, 0, None, :] - blob_xy(blobs)[None], axis=-1)
         k = d.argmin(axis=1)
         n_in = np.bincount(k, minlength=len(blobs))[k]
         return {
@@ -912,15 +1037,19 @@ class ParticleTracker:
             "bend": np.full(self.n, np.nan),
         }
 
-    def update(self, labels: np.ndarray, blobs: pd.DataFrame) -> dict | None:
+    def update(
+        self, labels: np.ndarray, blobs: BlobTable | pd.DataFrame, frame: int
+    ) -> dict | None:
         """Process one frame.
 
         Parameters
         ----------
         labels : ndarray, shape (h, w), int32
             Blob label image from :func:`zf3d.detect.find_blobs`.
-        blobs : DataFrame
-            Blob table from :func:`zf3d.detect.find_blobs`.
+        blobs : BlobTable or DataFrame
+            Blob table from :func:`zf3d.detect.find_blobs` (or with the same columns).
+        frame : int
+            The frame's number in the video (>= 0; keys the random draws).
 
         Returns
         -------
@@ -929,10 +1058,13 @@ class ParticleTracker:
         """
         if not self.initialised:
             return self._out_init(blobs) if self._init(blobs) else None
-        n, p, rng = self.n, self.p, self.rng
+        n, p = self.n, self.p
+        # keys: the fish's last position and head, exactly what a converged run shares
+        keys = np.concatenate([self.pos_hist[:, 0], self.head[:, None]], axis=1)
+        rng = FishStreams(self.root, frame, keys)
         K = len(blobs)
-        bxy = blobs[["x", "y"]].to_numpy(float)
-        barea = blobs["area"].to_numpy(float)
+        bxy = blob_xy(blobs)
+        barea = np.asarray(blobs["area"], float)
 
         # ---- predict
         steps = np.linalg.norm(np.diff(self.pos_hist, axis=1), axis=-1)  # (n, 3) newest first
@@ -957,12 +1089,12 @@ class ParticleTracker:
         )
 
         # ---- score particles against blobs, assign fish to blobs
-        pts = ellipse_points(self.pos, self.a[:, None], self.b[:, None], self.delta, self.unit)
-        padded = self._padded = pad_labels(labels, self._padded)  # once per frame
-        plab = lookup_padded(padded, pts)  # (n, P, m)
+        plab, on_label = ellipse_labels(
+            self.pos, self.a, self.b, self.delta, self.unit, labels, n_labels=K + 1
+        )
         assigned = np.full(n, -1, dtype=np.int64)
         if K:
-            S = blob_scores(plab, K)
+            S = blob_scores(on_label, plab.shape[1] * plab.shape[2])
             pred = self.pos.mean(axis=1)
             gate = np.maximum(self.a, 4.0) * (1.5 + 0.5 * np.minimum(self.coast_count, 10))
             d2 = ((pred[:, None, :] - bxy[None]) ** 2).sum(-1)
@@ -990,7 +1122,12 @@ class ParticleTracker:
                 fish = np.flatnonzero((assigned == k) & ~coasting)
                 if fish.size < 2:
                     continue
-                fpos, fdel, fpts = self.pos[fish], self.delta[fish], pts[fish]
+                # the coordinate ascent visits the fish in an order that does not depend
+                # on their ids (by last position), so permuted runs agree
+                fish = fish[np.lexsort(keys[fish].T[::-1])]
+                fish_rng = rng.subset(fish)
+                fpos, fdel = self.pos[fish], self.delta[fish]
+                fpts = ellipse_points(fpos, self.a[fish, None], self.b[fish, None], fdel, self.unit)
                 # the fish's last observed shape (foreshortening changes slowly)
                 fa, fb = self.a_last[fish], self.b_last[fish]
                 on = plab[fish] == k + 1
@@ -999,13 +1136,15 @@ class ParticleTracker:
                 for stage in range(JOINT_STAGES):
                     if stage:
                         # annealing: redraw the particles around the stage's fit, score again
-                        idx = systematic_resample(wj, rng)
+                        idx = systematic_resample(wj, fish_rng)
                         fpos = np.take_along_axis(fpos, idx[..., None], axis=1)
                         fdel = np.take_along_axis(fdel, idx, axis=1)
-                        fpos = fpos + ANNEAL_PX * rng.standard_normal(fpos.shape)
-                        fdel = wrap180(fdel + ANNEAL_DEG * rng.standard_normal(fdel.shape))
-                        fpts = ellipse_points(fpos, fa[:, None], fb[:, None], fdel, self.unit)
-                        on = lookup_padded(padded, fpts) == k + 1
+                        fpos = fpos + ANNEAL_PX * fish_rng.standard_normal(fpos.shape)
+                        fdel = wrap180(fdel + ANNEAL_DEG * fish_rng.standard_normal(fdel.shape))
+                        flab, fpts = ellipse_labels(
+                            fpos, fa, fb, fdel, self.unit, labels, points=True
+                        )
+                        on = flab == k + 1
                     wj, cj, aj = joint_weights(
                         fpos,
                         fdel,
@@ -1025,7 +1164,7 @@ class ParticleTracker:
                 wt = wj**JOINT_RESAMPLE_POWER + 1e-300
                 w[fish] = wt / wt.sum(axis=1, keepdims=True)
                 if SPLIT_BLEND > 0:
-                    bx0, by0, bx1, by1 = (int(blobs[c].iat[k]) for c in ("x0", "y0", "x1", "y1"))
+                    bx0, by0, bx1, by1 = (int(blobs[c][k]) for c in ("x0", "y0", "x1", "y1"))
                     ys, xs = np.nonzero(labels[by0:by1, bx0:bx1] == k + 1)
                     fx, fy = (xs + bx0).astype(float), (ys + by0).astype(float)
                     owner = split_blob(fx, fy, cj, self.a[fish], self.b[fish], aj, n_iter=1)
@@ -1039,9 +1178,9 @@ class ParticleTracker:
         if isolated.any():
             k = assigned[isolated]
             est[isolated] = bxy[k]
-            axis[isolated] = blobs["angle"].to_numpy(float)[k]
-            major[isolated] = blobs["major"].to_numpy(float)[k]
-            minor[isolated] = blobs["minor"].to_numpy(float)[k]
+            axis[isolated] = np.asarray(blobs["angle"], float)[k]
+            major[isolated] = np.asarray(blobs["major"], float)[k]
+            minor[isolated] = np.asarray(blobs["minor"], float)[k]
             coasting[isolated] = False
         # head / tail: from the body shape of a single fish; else the motion direction;
         # else, at rest or merged (where the estimate's motion is unreliable), the
@@ -1054,7 +1193,7 @@ class ParticleTracker:
         has_shape = "skew" in blobs and "bend" in blobs
         if isolated.any() and has_shape:
             k = assigned[isolated]
-            by_shape = shape_head(axis[isolated], blobs["skew"].to_numpy(float)[k])
+            by_shape = shape_head(axis[isolated], np.asarray(blobs["skew"], float)[k])
             head[isolated] = np.where(np.isnan(by_shape), head[isolated], by_shape)
         # body bend in the head's frame; a merged fish's bend is not measured: no turn
         bend_out = np.full(n, np.nan)
@@ -1062,22 +1201,27 @@ class ParticleTracker:
             self.bend = np.zeros(n)
             if isolated.any():
                 along = np.abs(wrap180(head[isolated] - axis[isolated])) <= 90.0
-                bend = blobs["bend"].to_numpy(float)[assigned[isolated]]
+                bend = np.asarray(blobs["bend"], float)[assigned[isolated]]
                 self.bend[isolated] = np.where(along, bend, -bend)
                 bend_out[isolated] = self.bend[isolated]
 
-        # ---- appearance: running mean length / width of isolated, single-sized blobs
+        # ---- appearance: mean length / width of the fish's last APPEARANCE_WINDOW
+        # isolated, single-sized blobs (a window, not a running mean: the state must
+        # forget), else the video's single fish
         if isolated.any():
             k = assigned[isolated]
             single = barea[k] < 1.5 * self.area_ref
             idx = np.flatnonzero(isolated)[single]
             if idx.size:
-                self.n_obs[idx] += 1
                 self.a_last[idx], self.b_last[idx] = major[idx], minor[idx]
-                r = 1.0 / self.n_obs[idx]
-                self.a[idx] += r * (major[idx] - self.a[idx])
-                self.b[idx] += r * (minor[idx] - self.b[idx])
-                self.area_ref += 0.05 * (float(np.median(barea[k[single]])) - self.area_ref)
+                self.obs_ab[idx, 1:] = self.obs_ab[idx, :-1]
+                self.obs_ab[idx, 0] = np.stack([major[idx], minor[idx]], axis=-1)
+                self._areas.append(float(np.median(barea[k[single]])))
+        seen = ~np.isnan(self.obs_ab[:, :, 0])
+        cnt = seen.sum(axis=1)
+        tot = np.where(seen[..., None], self.obs_ab, 0.0).sum(axis=1)
+        ab = np.where(cnt[:, None] > 0, tot / np.maximum(cnt, 1)[:, None], self.ref_ab)
+        self.a, self.b = ab[:, 0].copy(), ab[:, 1].copy()
 
         # ---- resample; isolated fish restart from their observation
         idx = systematic_resample(w, rng)
@@ -1096,7 +1240,8 @@ class ParticleTracker:
         self.coast_count = np.where(coasting, self.coast_count + 1, 0)
         # a fish coming out of a merge has estimated, not observed, steps: restart its model
         rejoined = isolated & (self.prev_n_in != 1)
-        self.hist_len = np.where(coasting | rejoined, np.where(coasting, 0, 1), self.hist_len + 1)
+        grown = np.minimum(self.hist_len + 1, self.HIST)  # capped: longer is no different
+        self.hist_len = np.where(coasting | rejoined, np.where(coasting, 0, 1), grown)
         self.prev_n_in = n_in_blob
         return {
             "x": est[:, 0],
@@ -1120,13 +1265,15 @@ def track(
     rng: np.random.Generator,
     background: np.ndarray | None = None,
     n_frames: int | None = None,
+    first_frame: int = 0,
+    single: dict | None = None,
 ) -> pd.DataFrame:
     """Track ``n_fish`` fish through grey frames.
 
     Parameters
     ----------
     frames : iterable of ndarray, each (h, w) uint8
-        Frames in order; frame numbers are their 0-based positions.
+        Frames in order; frame numbers count from ``first_frame``.
     n_fish : int
         Number of fish; identities 0..n_fish-1.
     params : dict
@@ -1134,10 +1281,16 @@ def track(
     rng : numpy.random.Generator
         Source of every random draw.
     background : ndarray, shape (h, w), optional
-        Background image. If None, all frames are read into memory and the background is the
-        median of ``background_frames`` evenly spaced frames.
+        Background image. If None, all frames are read into memory; the background, the
+        polarity (if "auto") and ``single`` come from ``background_frames`` evenly spaced
+        frames (:func:`sample_model`).
     n_frames : int, optional
         Number of frames, for the progress bar only.
+    first_frame : int
+        The first frame's number in the video (a chunk of it): the output's frame numbers
+        and the random draws (:class:`FishStreams`) count from it.
+    single : dict, optional
+        The video's single fish (:func:`single_fish`); see :class:`ParticleTracker`.
 
     Returns
     -------
@@ -1155,22 +1308,19 @@ def track(
         Bad parameters or frames, or no frame ever shows ``n_fish`` fish.
     """
     p = params_with_defaults(params)
-    tracker = ParticleTracker(n_fish, p, rng)
-    pol = p["polarity"]
     if background is None:
         frames = list(frames)
         if not frames:
             raise Zf3dError("track: no frames")
         n_frames = len(frames)
         pick = np.unique(np.linspace(0, n_frames - 1, min(p["background_frames"], n_frames)))
-        sample = np.stack([frames[int(i)] for i in pick])
-        background = estimate_background(sample)
-        if pol == "auto":
-            pol = polarity(sample, background)
+        p, background, single = sample_model(np.stack([frames[int(i)] for i in pick]), p, n_fish)
+    tracker = ParticleTracker(n_fish, p, rng, single)
+    pol = p["polarity"]
     # grey levels: the frame-by-frame contrast is then one saturating uint8 subtraction
     background = np.clip(np.rint(np.asarray(background, dtype=np.float32)), 0, 255).astype(np.uint8)
 
-    def detect(t: int, frame: np.ndarray) -> tuple[np.ndarray, pd.DataFrame]:
+    def detect(t: int, frame: np.ndarray) -> tuple[np.ndarray, BlobTable]:
         nonlocal pol
         frame = np.asarray(frame)
         if frame.ndim != 2:
@@ -1186,7 +1336,7 @@ def track(
             mask[:] = False
         labels, blobs = find_blobs(mask, p["min_area_px"])
         if p["split_blobs"] and len(blobs):
-            single = tracker.area_ref if tracker.initialised else float(blobs["area"].median())
+            single = tracker.area_ref if tracker.initialised else float(np.median(blobs["area"]))
             labels, blobs = split_blobs(
                 diff, labels, blobs, p["threshold"], SPLIT_AREA_RATIO * single, p["min_area_px"]
             )
@@ -1194,7 +1344,7 @@ def track(
 
     odd_frames: list[int] = []
     observations = (detect(t, f) for t, f in enumerate(frames))
-    df = _run(tracker, observations, p, n_frames)
+    df = _run(tracker, observations, p, n_frames, first_frame)
     if odd_frames:
         log.warning(
             "%d frame(s) differ from the background almost everywhere and were treated as "
@@ -1205,8 +1355,11 @@ def track(
     return df
 
 
-def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) -> pd.DataFrame:
-    """Run the filter over ``(labels, blobs)`` per frame; backward pass; stitching."""
+def _run(
+    tracker: ParticleTracker, observations, p: dict, n_frames: int | None, first_frame: int = 0
+) -> pd.DataFrame:
+    """Run the filter over ``(labels, blobs)`` per frame (numbered from ``first_frame``);
+    backward pass; stitching."""
     cols: dict[str, list] = {c: [] for c in OUTPUT_COLUMNS}
 
     def emit(t: int, out: dict) -> None:
@@ -1223,12 +1376,12 @@ def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) 
     early: list[tuple[int, tuple]] = []
     backward: ParticleTracker | None = None
     for t, (labels, blobs) in enumerate(
-        tqdm(observations, total=n_frames, desc="track2d", disable=None)
+        tqdm(observations, total=n_frames, desc="track2d", disable=None), start=first_frame
     ):
-        out = tracker.update(labels, blobs)
+        out = tracker.update(labels, blobs, t)
         seen += 1
         if tracker.initialised:
-            area = blobs["area"].to_numpy() if len(blobs) else np.zeros(0)
+            area = np.asarray(blobs["area"]) if len(blobs) else np.zeros(0)
             fish_sized.append(int((area >= 0.5 * tracker.area_ref).sum()))
         if out is None:
             if len(early) < MAX_BACKWARD_FRAMES:
@@ -1243,7 +1396,7 @@ def _run(tracker: ParticleTracker, observations, p: dict, n_frames: int | None) 
         for t, (shape, ys, xs, lv, blobs) in reversed(early):
             labels = np.zeros(shape, dtype=np.int32)
             labels[ys, xs] = lv
-            emit(t, backward.update(labels, blobs))
+            emit(t, backward.update(labels, blobs, t))
     if not cols["frame"]:
         raise Zf3dError(
             f"track: no frame of {seen} showed {tracker.n} fish (blobs too few or too small); "
@@ -1307,7 +1460,7 @@ def check_fish_count(fish_sized: np.ndarray, n_fish: int, min_frames: int = 10) 
 
 def detection_observations(
     det: pd.DataFrame, shape: tuple[int, int], size_px: float
-) -> Iterator[tuple[np.ndarray, pd.DataFrame]]:
+) -> Iterator[tuple[np.ndarray, BlobTable]]:
     """External detections as the filter's observations: one labelled ellipse per detection.
 
     Each detection becomes a small blob (its ellipse if the table gives ``major, minor,
@@ -1332,7 +1485,7 @@ def detection_observations(
     Yields
     ------
     labels : ndarray, shape (h, w), int32
-    blobs : DataFrame
+    blobs : BlobTable
         As :func:`zf3d.detect.find_blobs`, with ``x, y`` the detected points.
     """
     h, w = shape
@@ -1376,7 +1529,7 @@ def detection_observations(
             # the detected points and shapes, not the centroids of the drawn pixels; a
             # drawn ellipse has no head / tail asymmetry or bend to measure
             arr = np.asarray(rows, dtype=np.float64)[present - 1]
-            blobs = blobs.assign(
+            blobs = blobs.replace(
                 x=arr[:, 0],
                 y=arr[:, 1],
                 major=arr[:, 2],
@@ -1482,10 +1635,13 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     the second (:func:`_track_fitted`).
 
     With ``chunk_frames > 0`` a video longer than that is tracked in chunks of
-    ``chunk_frames`` (overlapping by :data:`CHUNK_OVERLAP` frames), ``workers`` at a time in
-    separate processes (chunk ``k`` uses seed ``seed + k``); the chunks are joined in their
-    overlaps (:func:`zf3d.stitch.join_chunks`) and stitched once over the whole video. Memory
-    then grows with the chunk, not with the video, and the wall time divides by the workers.
+    ``chunk_frames`` (overlapping by ``chunk_overlap`` frames), ``workers`` at a time in
+    separate processes; the chunks are joined in their overlaps
+    (:func:`zf3d.stitch.join_chunks`) and stitched once over the whole video. Memory then
+    grows with the chunk, not with the video, and the wall time divides by the workers. A
+    chunk's filter starts afresh and converges to the unchunked run's state in the overlap
+    (see :class:`ParticleTracker`), so where it does the joined table equals the unchunked
+    one.
 
     Returns
     -------
@@ -1495,13 +1651,13 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     p = params_with_defaults(params)
     if p["fit_motion"]:
         return _track_fitted(source, n_fish, p)
-    p, background = _source_background(source, p)
+    p, background, single = _source_background(source, p, n_fish)
     n = len(source)
-    spans = chunk_spans(n, int(p["chunk_frames"]))
+    spans = chunk_spans(n, int(p["chunk_frames"]), int(p["chunk_overlap"]))
     if len(spans) == 1:
         rng = np.random.default_rng(int(p["seed"]))
-        return track(iter(source), n_fish, p, rng, background=background, n_frames=n)
-    jobs = [_chunk_job(source, spans, k, n_fish, p, background) for k in range(len(spans))]
+        return track(iter(source), n_fish, p, rng, background, n, single=single)
+    jobs = [_chunk_job(source, spans, k, n_fish, p, background, single) for k in range(len(spans))]
     log.info(
         "%s: %d frames in %d chunks of about %d frames, %d worker(s)",
         source.path,
@@ -1518,21 +1674,24 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     return join_chunk_tables(tables, p)
 
 
-def chunk_spans(n_frames: int, chunk_frames: int) -> list[tuple[int, int]]:
+def chunk_spans(
+    n_frames: int, chunk_frames: int, overlap: int = DEFAULTS["chunk_overlap"]
+) -> list[tuple[int, int]]:
     """The frame spans ``(start, stop)`` of a video tracked in chunks.
 
-    Chunks start every ``chunk_frames`` frames and run :data:`CHUNK_OVERLAP` frames into
-    the next one; a short tail joins the last chunk. ``chunk_frames`` 0, or a video not
-    longer than one chunk and its overlap, is one span.
+    Chunks start every ``chunk_frames`` frames and run ``overlap`` frames into the next
+    one; a short tail joins the last chunk. ``chunk_frames`` 0, or a video not longer than
+    one chunk and its overlap, is one span.
     """
-    if chunk_frames <= 0 or n_frames <= chunk_frames + CHUNK_OVERLAP:
+    if chunk_frames <= 0 or n_frames <= chunk_frames + overlap:
         return [(0, n_frames)]
-    starts = list(range(0, n_frames, chunk_frames))
+    # a chunk starts only where the previous one (with its overlap) does not reach the end
+    starts = [s for s in range(0, n_frames, chunk_frames) if s == 0 or s + overlap < n_frames]
     if n_frames - starts[-1] < chunk_frames // 2:  # no short tail: the last chunk runs on
         starts.pop()
     last = len(starts) - 1
     return [
-        (s, n_frames if k == last else min(s + chunk_frames + CHUNK_OVERLAP, n_frames))
+        (s, n_frames if k == last else min(s + chunk_frames + overlap, n_frames))
         for k, s in enumerate(starts)
     ]
 
@@ -1551,11 +1710,11 @@ def track_source_chunk(source, n_fish: int, params: dict, k: int) -> pd.DataFram
     p = params_with_defaults(params)
     if p["fit_motion"]:
         raise Zf3dError("track2d.fit_motion needs the whole video: not with chunk jobs")
-    p, background = _source_background(source, p)
-    spans = chunk_spans(len(source), int(p["chunk_frames"]))
+    p, background, single = _source_background(source, p, n_fish)
+    spans = chunk_spans(len(source), int(p["chunk_frames"]), int(p["chunk_overlap"]))
     if not 0 <= k < len(spans):
         raise Zf3dError(f"{source.path}: no chunk {k}; the video has {len(spans)} chunk(s)")
-    return _track_chunk(_chunk_job(source, spans, k, n_fish, p, background))
+    return _track_chunk(_chunk_job(source, spans, k, n_fish, p, background, single))
 
 
 def join_chunk_tables(tables: list[pd.DataFrame], params: dict) -> pd.DataFrame:
@@ -1567,8 +1726,40 @@ def join_chunk_tables(tables: list[pd.DataFrame], params: dict) -> pd.DataFrame:
     return df
 
 
-def _source_background(source, p: dict) -> tuple[dict, np.ndarray]:
-    """The background of a source (median of its sample) and the polarity, if "auto"."""
+def sample_model(sample: np.ndarray, p: dict, n_fish: int) -> tuple[dict, np.ndarray, float | None]:
+    """What a video's sample of frames tells before tracking.
+
+    Parameters
+    ----------
+    sample : ndarray, shape (k, h, w), uint8
+        Frames spread over the video.
+    p : dict
+        ``track2d`` parameters (defaults applied).
+    n_fish : int
+
+    Returns
+    -------
+    p : dict
+        ``p`` with ``polarity`` decided if it was "auto".
+    background : ndarray, shape (h, w), float32
+        Median of the sample (:func:`zf3d.detect.estimate_background`).
+    single : dict or None
+        The single fish (:func:`single_fish` of the sample's blobs).
+    """
+    background = estimate_background(sample)
+    if p["polarity"] == "auto":
+        p = {**p, "polarity": polarity(sample, background)}
+    bg8 = np.clip(np.rint(background), 0, 255).astype(np.uint8)
+    tables = []
+    for frame in sample:
+        mask = mask_from_contrast(contrast(frame, bg8, p["polarity"]), p["threshold"])
+        if np.count_nonzero(mask) <= MAX_FOREGROUND * mask.size:
+            tables.append(find_blobs(mask, p["min_area_px"])[1])
+    return p, background, single_fish(tables, n_fish)
+
+
+def _source_background(source, p: dict, n_fish: int) -> tuple[dict, np.ndarray, float | None]:
+    """:func:`sample_model` of a source's sample; a blank video is an error."""
     sample = source.sample(int(p["background_frames"]))
     lo, hi = int(sample.min()), int(sample.max())
     if hi - lo < BLANK_RANGE:
@@ -1576,18 +1767,28 @@ def _source_background(source, p: dict) -> tuple[dict, np.ndarray]:
             f"{source.path}: blank video: every sampled frame is uniform (grey levels "
             f"{lo}-{hi} in {len(sample)} frames); check the recording (lens cap, exposure)"
         )
-    background = estimate_background(sample)
-    if p["polarity"] == "auto":
-        p = {**p, "polarity": polarity(sample, background)}
+    auto = p["polarity"] == "auto"
+    p, background, single = sample_model(sample, p, n_fish)
+    if auto:
         log.info("%s: fish polarity %s", source.path, p["polarity"])
-    return p, background
+    log.info(
+        "%s: single fish %s (from %d sampled frames)",
+        source.path,
+        "unknown"
+        if single is None
+        else "area {area:.0f} px, major {major:.1f} px, minor {minor:.1f} px".format(**single),
+        len(sample),
+    )
+    return p, background, single
 
 
-def _chunk_job(source, spans, k: int, n_fish: int, p: dict, background) -> tuple:
-    # chunk k: its own seed, no stitching (that runs once on the joined table)
-    chunk_p = {**p, "seed": int(p["seed"]) + k, "stitch": {**p["stitch"], "enabled": False}}
+def _chunk_job(source, spans, k: int, n_fish: int, p: dict, background, single) -> tuple:
+    # Every chunk has the run's seed: the draws are keyed by frame and fish state
+    # (FishStreams), so a chunk converges to the unchunked run. No stitching here: that
+    # runs once on the joined table.
+    chunk_p = {**p, "stitch": {**p["stitch"], "enabled": False}}
     start, stop = spans[k]
-    return (source, start, stop, n_fish, chunk_p, background)
+    return (source, start, stop, n_fish, chunk_p, background, single)
 
 
 def _track_fitted(source, n_fish: int, p: dict) -> pd.DataFrame:
@@ -1612,10 +1813,17 @@ def _track_fitted(source, n_fish: int, p: dict) -> pd.DataFrame:
 def _track_chunk(job: tuple) -> pd.DataFrame:
     """Track frames ``start .. stop - 1`` of a source (one chunk; runs in a worker process;
     a :class:`~zf3d.io.video.FrameSource` pickles as its path and frame window)."""
-    src, start, stop, n_fish, p, background = job
+    src, start, stop, n_fish, p, background, single = job
     rng = np.random.default_rng(int(p["seed"]))
     df = track(
-        src.frames(start, stop), n_fish, p, rng, background=background, n_frames=stop - start
+        src.frames(start, stop),
+        n_fish,
+        p,
+        rng,
+        background=background,
+        n_frames=stop - start,
+        first_frame=start,
+        single=single,
     )
     log.info("%s: chunk of frames %d-%d tracked", src.path, start, stop - 1)
-    return df.assign(frame=df["frame"] + start)
+    return df

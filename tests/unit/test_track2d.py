@@ -9,11 +9,13 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from zf3d.errors import Zf3dError
+from zf3d.kernels import label_counts
 from zf3d.track2d import (
     DEFAULTS,
     OUTPUT_COLUMNS,
     assign_blobs,
     blob_scores,
+    blob_xy,
     detection_observations,
     ellipse_cover,
     ellipse_points,
@@ -148,7 +150,7 @@ def test_lookup_outside_image_is_background():
 
 def test_blob_scores_bincount():
     pl = np.array([[[1, 1, 0, 2], [2, 2, 2, 2]], [[0, 0, 0, 0], [1, 0, 0, 0]]])
-    S = blob_scores(pl, 2)
+    S = blob_scores(label_counts(pl, 3), 8)
     np.testing.assert_allclose(S, [[2 / 8, 5 / 8], [1 / 8, 0.0]])
     np.testing.assert_allclose(weigh(pl, np.array([2, 0])), [[0.25, 1.0], [0.0, 0.0]])
 
@@ -227,6 +229,36 @@ def test_joint_weights_spread_fish_over_merged_blob():
 # ----------------------------------------------------------------------------- resampling
 
 
+def test_fish_streams_depend_on_the_fish_state_not_its_index():
+    from zf3d.track2d import FishStreams
+
+    keys = np.array([[10.0, 20.0, 90.0], [11.0, 20.0, 90.0], [300.5, 7.25, -45.0]])
+    a = FishStreams(7, 12, keys)
+    b = FishStreams(7, 12, keys[[2, 0, 1]])  # the same fish in another order
+    za, zb = a.standard_normal((3, 50, 2)), b.standard_normal((3, 50, 2))
+    assert np.array_equal(za[[2, 0, 1]], zb)
+    assert np.array_equal(a.random((3, 4))[[2, 0, 1]], b.random((3, 4)))
+    # a subset draws what those fish would draw; another frame or root draws differently
+    c = FishStreams(7, 12, keys)
+    assert np.array_equal(c.subset([2]).standard_normal((1, 50, 2)), za[[2]])
+    assert not np.array_equal(
+        FishStreams(7, 13, keys).standard_normal((3, 5)),
+        FishStreams(7, 12, keys).standard_normal((3, 5)),
+    )
+    assert not np.array_equal(
+        FishStreams(8, 12, keys).standard_normal((3, 5)),
+        FishStreams(7, 12, keys).standard_normal((3, 5)),
+    )
+    # the draws are standard normal / uniform
+    many = FishStreams(1, 0, keys).standard_normal((3, 20000))
+    assert abs(many.mean()) < 0.03 and abs(many.std() - 1) < 0.03
+    with pytest.raises(Zf3dError, match="first axis"):
+        a.standard_normal((2, 5))
+    # systematic resampling takes the streams as its generator
+    idx = systematic_resample(np.ones((3, 10)), FishStreams(1, 0, keys))
+    assert idx.shape == (3, 10)
+
+
 def test_systematic_resample_keeps_distribution():
     rng = np.random.default_rng(3)
     n_part = 1000
@@ -252,6 +284,8 @@ def test_params_defaults_and_errors():
         params_with_defaults({"particle": 50})
     with pytest.raises(Zf3dError):
         params_with_defaults({"theta_mix": 2})
+    with pytest.raises(Zf3dError, match="per_fish and track2d.chunk_frames"):
+        params_with_defaults({"chunk_frames": 100, "per_fish": {0: {"sigma_v_px": 2.0}}})
 
 
 # ----------------------------------------------------------------------------- tracking
@@ -362,9 +396,9 @@ def test_detection_observations_keep_close_points_apart():
     assert len(obs) == 3  # frames 0..2; frame 1 has no detection
     labels, blobs = obs[0]
     assert len(blobs) == 3 and (np.unique(labels[labels > 0]) == [1, 2, 3]).all()
-    np.testing.assert_allclose(blobs[["x", "y"]].to_numpy(), det[["x", "y"]].to_numpy()[:3])
+    np.testing.assert_allclose(blob_xy(blobs), det[["x", "y"]].to_numpy()[:3])
     # overlapping discs are shared by nearest point; the occluded one has twice the area
-    a = blobs["area"].to_numpy()
+    a = np.asarray(blobs["area"])
     assert a[0] < np.pi * 36 and abs(a[2] / (np.pi * 72) - 1) < 0.15
     assert len(obs[1][1]) == 0 and (obs[1][0] == 0).all()
 
@@ -418,6 +452,11 @@ def test_chunked_tracking_keeps_ids_across_chunks(tmp_path):
     _, ids = linear_sum_assignment(np.linalg.norm(pos[0][:, None] - gt[0][None], axis=-1).T)
     err = np.linalg.norm(pos[:, ids] - gt, axis=-1)
     assert np.percentile(err, 99) < 2.0  # the same fish keeps its id through every chunk
+    # the chunk's filter, started afresh, converges to the one-pass run in the overlap:
+    # the joined table is the one-pass table
+    one = track_source(src, 3, {"particles": 100})
+    cols = ["frame", "id", "x", "y", "major", "minor", "angle", "n_in_blob"]
+    pd.testing.assert_frame_equal(df[cols], one[cols])
 
 
 def test_fit_motion_two_passes_use_the_fitted_parameters(tmp_path, caplog):
@@ -485,9 +524,32 @@ def test_track_detections_refuses_coordinates_beyond_any_image():
 
 
 def test_chunk_spans_overlap_and_absorb_a_short_tail():
-    from zf3d.track2d import CHUNK_OVERLAP, chunk_spans
+    from zf3d.track2d import chunk_spans
 
-    assert CHUNK_OVERLAP == 60
-    assert chunk_spans(200, 60) == [(0, 120), (60, 180), (120, 200)]  # tail of 20 joins
-    assert chunk_spans(250, 60) == [(0, 120), (60, 180), (120, 240), (180, 250)]
-    assert chunk_spans(100, 0) == [(0, 100)] and chunk_spans(110, 50) == [(0, 110)]
+    o = 300  # the default overlap
+    assert chunk_spans(4 * o, o) == [(0, 2 * o), (o, 3 * o), (2 * o, 4 * o)]
+    # a tail shorter than half a chunk joins the last chunk
+    assert chunk_spans(9 * o + o // 2, 4 * o) == [(0, 5 * o), (4 * o, 9 * o + o // 2)]
+    # no chunk lies wholly inside the previous one's overlap
+    for n in range(o + 1, 12 * o, 7):
+        spans = chunk_spans(n, o)
+        assert all(s1 < e0 < e1 for (_, e0), (s1, e1) in zip(spans[:-1], spans[1:], strict=True))
+        assert spans[0][0] == 0 and spans[-1][1] == n
+    assert chunk_spans(100, 0) == [(0, 100)] and chunk_spans(o + 50, 50) == [(0, o + 50)]
+
+
+def test_single_fish_from_frames_where_every_fish_is_alone():
+    from zf3d.track2d import single_fish
+
+    def blobs(areas, major=30.0, minor=8.0):
+        return pd.DataFrame({"area": areas, "major": major, "minor": minor})
+
+    # 3 fish: frames with 3 blobs give the single fish; a merged frame (2 blobs) is ignored
+    frames = [blobs([200.0, 210.0, 190.0]), blobs([400.0, 200.0], major=50.0), blobs([205.0] * 3)]
+    assert single_fish(frames, 3) == {"area": 205.0, "major": 30.0, "minor": 8.0}
+    # no frame shows every fish alone: the frames with the most blobs (here 2 of them)
+    merged = [blobs([400.0, 200.0, 180.0], major=40.0), blobs([610.0]), blobs([220.0, 190.0])]
+    assert single_fish(merged, 4) == {"area": 200.0, "major": 40.0, "minor": 8.0}
+    # too few fish declared: the most blobs, not the declared count, give the single fish
+    assert single_fish(frames, 1)["area"] == 205.0
+    assert single_fish([blobs([]), blobs([])], 3) is None

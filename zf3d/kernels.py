@@ -1,0 +1,362 @@
+"""Compiled inner loops of the particle filter (numba).
+
+The tracker's hot path reads the label image under ``n_fish x n_particles x n_points``
+ellipse sample points every frame (200 000 lookups for 5 fish) and, in a blob of merged
+fish, counts how many other ellipses cover each point. In numpy each step materialises
+a full ``(n, P, m)`` array (points, rounded indices, labels), so the work is memory
+traffic; here each point is computed, rounded and looked up in one pass.
+
+Every kernel reproduces the numpy reference in :mod:`zf3d.track2d` bit for bit (same
+float32 / float64 operations in the same order, no fused multiply-add since
+``fastmath`` is off; the transcendental functions stay in numpy), so the tracks do not
+depend on which is used. ``tests/unit/test_kernels.py`` checks this on random inputs.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from zf3d.errors import Zf3dError
+
+# Compiled on first use and cached next to this file (``__pycache__``), so later
+# processes (Snakemake jobs, chunk workers) load them instead of compiling (numba and
+# the cached kernels load in about 0.3 s; compiling them all takes a few seconds).
+_jit = numba.njit(cache=True, nogil=True)
+
+
+@_jit
+def _ellipse_labels(px, py, cos, sin, half_major, half_minor, ux, uy, labels, out, pts, counts):
+    n, n_part = px.shape
+    m = ux.shape[0]
+    h, w = labels.shape
+    lo = np.float32(-1.0)
+    wf, hf = np.float32(w), np.float32(h)
+    half = np.float32(1.5)
+    keep = pts.shape[0] > 0
+    n_count = counts.shape[1]
+    for i in range(n):
+        ha, hb = half_major[i], half_minor[i]
+        for p in range(n_part):
+            c, s = cos[i, p], sin[i, p]
+            x0, y0 = px[i, p], py[i, p]
+            for j in range(m):
+                u = ux[j] * ha
+                v = uy[j] * hb
+                x = x0 + c * u - s * v
+                y = y0 + s * u + c * v
+                if keep:
+                    pts[i, p, j, 0] = x
+                    pts[i, p, j, 1] = y
+                # as track2d.lookup_padded: clip to the one-pixel border, round by +1.5
+                # and truncation, then shift back by the border
+                xi = np.int32(min(max(x, lo), wf) + half) - 1
+                yi = np.int32(min(max(y, lo), hf) + half) - 1
+                lab = labels[yi, xi] if 0 <= xi < w and 0 <= yi < h else 0
+                out[i, p, j] = lab
+                if lab < n_count:
+                    counts[i, lab] += 1
+    return out
+
+
+def ellipse_labels(
+    pos: np.ndarray,
+    major: np.ndarray,
+    minor: np.ndarray,
+    angle_deg: np.ndarray,
+    unit: np.ndarray,
+    labels: np.ndarray,
+    points: bool = False,
+    n_labels: int = 0,
+) -> np.ndarray | tuple[np.ndarray, ...]:
+    """Labels under the sample points of every particle's ellipse.
+
+    Equal to ``lookup_labels(labels, ellipse_points(pos, major[:, None], minor[:, None],
+    angle_deg, unit))`` of :mod:`zf3d.track2d`, without the intermediate arrays.
+
+    Parameters
+    ----------
+    pos : ndarray, shape (n, P, 2)
+        Particle centres, px.
+    major, minor : ndarray, shape (n,)
+        Full axes per fish, px.
+    angle_deg : ndarray, shape (n, P)
+        Major axis directions, deg.
+    unit : ndarray, shape (m, 2)
+        Points in the unit disc.
+    labels : ndarray, shape (h, w), int32
+        Label image (0 = background); points outside it read 0.
+    points : bool
+        Also return the points (those of :func:`zf3d.track2d.ellipse_points`).
+    n_labels : int
+        If > 0, also return how many of each fish's points read each label
+        ``0 .. n_labels - 1`` (:func:`label_counts`, counted in the same pass).
+
+    Returns
+    -------
+    labels : ndarray, shape (n, P, m), int32
+    points : ndarray, shape (n, P, m, 2), float32
+        Only with ``points=True``; px.
+    counts : ndarray, shape (n, n_labels), int64
+        Only with ``n_labels > 0``.
+    """
+    f4 = np.float32
+    pos = np.asarray(pos, dtype=f4)
+    th = np.radians(np.asarray(angle_deg, dtype=f4))
+    unit = np.asarray(unit, dtype=f4)
+    n, n_part = th.shape
+    out = np.empty((n, n_part, unit.shape[0]), dtype=np.int32)
+    pts = np.empty((n, n_part, unit.shape[0], 2) if points else (0, 0, 0, 2), dtype=f4)
+    counts = np.zeros((n, max(int(n_labels), 0)), dtype=np.int64)
+    _ellipse_labels(
+        np.ascontiguousarray(pos[..., 0]),
+        np.ascontiguousarray(pos[..., 1]),
+        np.cos(th),
+        np.sin(th),
+        f4(0.5) * np.asarray(major, dtype=f4),
+        f4(0.5) * np.asarray(minor, dtype=f4),
+        np.ascontiguousarray(unit[:, 0]),
+        np.ascontiguousarray(unit[:, 1]),
+        np.ascontiguousarray(labels, dtype=np.int32),
+        out,
+        pts,
+        counts,
+    )
+    extra = ((pts,) if points else ()) + ((counts,) if n_labels > 0 else ())
+    return (out, *extra) if extra else out
+
+
+@_jit
+def _label_counts(point_labels, n_labels):
+    n, n_part, m = point_labels.shape
+    out = np.zeros((n, n_labels), dtype=np.int64)
+    for i in range(n):
+        for p in range(n_part):
+            for j in range(m):
+                lab = point_labels[i, p, j]
+                if 0 <= lab < n_labels:
+                    out[i, lab] += 1
+    return out
+
+
+def label_counts(point_labels: np.ndarray, n_labels: int) -> np.ndarray:
+    """How many of each fish's sample points read each label.
+
+    Parameters
+    ----------
+    point_labels : ndarray, shape (n, P, m), int
+        Labels in ``0 .. n_labels - 1`` (others are not counted).
+    n_labels : int
+
+    Returns
+    -------
+    ndarray, shape (n, n_labels), int64
+    """
+    return _label_counts(np.ascontiguousarray(point_labels), int(n_labels))
+
+
+@_jit
+def _label_fractions(point_labels, label, out):
+    n, n_part, m = point_labels.shape
+    for i in range(n):
+        for p in range(n_part):
+            k = 0
+            if label[i] > 0:
+                for j in range(m):
+                    if point_labels[i, p, j] == label[i]:
+                        k += 1
+            out[i, p] = k / m
+    return out
+
+
+def label_fractions(point_labels: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Fraction of each particle's points that read its fish's label (eq. (8)).
+
+    Parameters
+    ----------
+    point_labels : ndarray, shape (n, P, m), int
+    label : ndarray, shape (n,), int
+        One label per fish; <= 0 = none (fraction 0).
+
+    Returns
+    -------
+    ndarray, shape (n, P), float64
+    """
+    n, n_part, _ = point_labels.shape
+    return _label_fractions(
+        np.ascontiguousarray(point_labels),
+        np.ascontiguousarray(label, dtype=np.int64),
+        np.empty((n, n_part)),
+    )
+
+
+@_jit
+def _cover(x, y, cx, cy, cos, sin, sa, sb, skip):
+    """Ellipses other than ``skip`` that contain the point (x, y)."""
+    k = 0
+    for e in range(cx.shape[0]):
+        if e == skip:
+            continue
+        dx = x - cx[e]
+        dy = y - cy[e]
+        # the order of track2d's former numpy: (dx c + dy s) / sa, (dx (-s) + dy c) / sb
+        u = (dx * cos[e] + dy * sin[e]) / sa[e]
+        v = (dx * -sin[e] + dy * cos[e]) / sb[e]
+        if u * u + v * v <= 1.0:
+            k += 1
+    return k
+
+
+@_jit
+def _ellipse_cover(x, y, cx, cy, cos, sin, sa, sb, out):
+    for q in range(x.shape[0]):
+        out[q] = _cover(np.float64(x[q]), np.float64(y[q]), cx, cy, cos, sin, sa, sb, -1)
+    return out
+
+
+def ellipse_cover_counts(
+    x: np.ndarray,
+    y: np.ndarray,
+    centres: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    half_major: np.ndarray,
+    half_minor: np.ndarray,
+) -> np.ndarray:
+    """How many ellipses contain each point (the loop of :func:`zf3d.track2d.ellipse_cover`).
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (q,), float32 or float64
+        Points, px (the arithmetic is float64).
+    centres : ndarray, shape (J, 2)
+        Ellipse centres, px.
+    cos, sin : ndarray, shape (J,)
+        Cosine and sine of the major axis directions.
+    half_major, half_minor : ndarray, shape (J,)
+        Half axes, px (> 0).
+
+    Returns
+    -------
+    ndarray, shape (q,), int64
+    """
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    f8 = np.float64
+    return _ellipse_cover(
+        np.ascontiguousarray(x),
+        np.ascontiguousarray(y),
+        np.ascontiguousarray(c[:, 0]),
+        np.ascontiguousarray(c[:, 1]),
+        np.asarray(cos, dtype=f8),
+        np.asarray(sin, dtype=f8),
+        np.asarray(half_major, dtype=f8),
+        np.asarray(half_minor, dtype=f8),
+        np.empty(np.shape(x), dtype=np.int64),
+    )
+
+
+# numpy sums up to this many values in one unrolled block (PW_BLOCKSIZE, loops_utils.h)
+PAIRWISE_BLOCK = 128
+
+
+@_jit
+def _block_sum(a, n):
+    # numpy's pairwise summation of n <= PAIRWISE_BLOCK values, so that a mean here
+    # equals ndarray.mean's bit for bit (not recursive: numba's cache fails on recursion)
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@_jit
+def _joint_means(pts, on, cx, cy, cos, sin, sa, sb, skip, powers, outside, out):
+    n_part, q = on.shape
+    val = np.empty(q)
+    for p in range(n_part):
+        for j in range(q):
+            if on[p, j]:
+                c = _cover(np.float64(pts[p, j, 0]), np.float64(pts[p, j, 1]),
+                           cx, cy, cos, sin, sa, sb, skip)  # fmt: skip
+                val[j] = powers[c]
+            else:
+                val[j] = -outside
+        out[p] = _block_sum(val, q) / q
+    return out
+
+
+def joint_means(
+    pts: np.ndarray,
+    on_blob: np.ndarray,
+    centres: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    half_major: np.ndarray,
+    half_minor: np.ndarray,
+    skip: int,
+    powers: np.ndarray,
+    outside: float,
+) -> np.ndarray:
+    """One fish's particle scores in a merged blob (the inner step of
+    :func:`zf3d.track2d.joint_weights`).
+
+    Each particle scores the mean over its points of ``powers[c]`` on the blob, where ``c``
+    counts the ellipses other than ``skip`` that cover the point, and ``-outside`` off it.
+
+    Parameters
+    ----------
+    pts : ndarray, shape (P, q, 2), float32
+        The particles' ellipse sample points, px.
+    on_blob : ndarray, shape (P, q), bool
+    centres : ndarray, shape (J, 2)
+        The fish's current ellipses, px.
+    cos, sin, half_major, half_minor : ndarray, shape (J,)
+        Their axis directions and half axes (px, > 0).
+    skip : int
+        The fish scored (its own ellipse does not count).
+    powers : ndarray, shape (J,)
+        ``overlap ** c`` for ``c = 0 .. J - 1``.
+    outside : float
+
+    Returns
+    -------
+    ndarray, shape (P,), float64
+    """
+    if on_blob.shape[-1] > PAIRWISE_BLOCK:
+        raise Zf3dError(
+            f"joint_means: {on_blob.shape[-1]} sample points per ellipse; at most "
+            f"{PAIRWISE_BLOCK} (the block numpy sums in one piece)"
+        )
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    return _joint_means(
+        np.ascontiguousarray(pts, dtype=np.float32),
+        np.ascontiguousarray(on_blob, dtype=np.bool_),
+        np.ascontiguousarray(c[:, 0]),
+        np.ascontiguousarray(c[:, 1]),
+        np.asarray(cos, dtype=np.float64),
+        np.asarray(sin, dtype=np.float64),
+        np.asarray(half_major, dtype=np.float64),
+        np.asarray(half_minor, dtype=np.float64),
+        int(skip),
+        np.asarray(powers, dtype=np.float64),
+        float(outside),
+        np.empty(on_blob.shape[0]),
+    )
