@@ -34,6 +34,50 @@ BLOB_COLUMNS = [
     "y1",
 ]
 SPLIT_LEVELS = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0)  # threshold multipliers tried on a merged blob
+MEDIAN_BLOCK_ROWS = 8  # rows per block of the background median (fastest of 8 / 32 / 128)
+
+
+class BlobTable:
+    """One frame's blobs: columns of equal length, read like a DataFrame's.
+
+    ``len(table)`` is the number of blobs, ``table["x"]`` a column (an ndarray),
+    ``"skew" in table`` tests for a column, :meth:`to_frame` gives a DataFrame. The tracker
+    builds one per frame; a DataFrame costs about 1 ms to build and 0.1 ms per column read,
+    as much as the particle weighting of a fish. Code that reads blob tables reads
+    columns with ``np.asarray(table[name])``, so a DataFrame with the same columns (e.g.
+    external detections) works too.
+
+    Parameters
+    ----------
+    columns : dict of str to array_like, shape (k,) each
+    """
+
+    __slots__ = ("columns", "_n")
+
+    def __init__(self, columns: dict) -> None:
+        self.columns = {str(k): np.asarray(v) for k, v in columns.items()}
+        lengths = {len(v) for v in self.columns.values()}
+        if len(lengths) > 1:
+            raise Zf3dError(f"BlobTable: columns differ in length: {sorted(lengths)}")
+        self._n = lengths.pop() if lengths else 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.columns
+
+    def replace(self, **columns) -> BlobTable:
+        """A copy with some columns replaced (scalars are broadcast to every row)."""
+        new = {k: np.broadcast_to(v, (self._n,)).copy() for k, v in columns.items()}
+        return BlobTable({**self.columns, **new})
+
+    def to_frame(self) -> pd.DataFrame:
+        """The table as a DataFrame (columns in order)."""
+        return pd.DataFrame(self.columns)
 
 
 def _check_stack(frames: np.ndarray) -> np.ndarray:
@@ -60,7 +104,45 @@ def estimate_background(frames: np.ndarray) -> np.ndarray:
         Background grey level.
     """
     frames = _check_stack(frames)
-    return np.median(frames, axis=0).astype(np.float32)
+    if frames.dtype != np.uint8:
+        return np.median(frames, axis=0).astype(np.float32)
+    # np.median sorts 60 values per pixel (1.4 s at 1280 x 1024); for 8-bit frames the two
+    # middle order statistics come exactly from 8 counting passes each (0.3 s)
+    n = frames.shape[0]
+    out = np.empty(frames.shape[1:], dtype=np.float32)
+    for r0 in range(0, frames.shape[1], MEDIAN_BLOCK_ROWS):  # row blocks stay in cache
+        block = frames[:, r0 : r0 + MEDIAN_BLOCK_ROWS]
+        lo, hi = (kth_smallest_uint8(block, k) for k in ((n - 1) // 2, n // 2))
+        out[r0 : r0 + MEDIAN_BLOCK_ROWS] = (lo.astype(np.float32) + hi) / 2
+    return out
+
+
+def kth_smallest_uint8(frames: np.ndarray, k: int) -> np.ndarray:
+    """The ``k``-th smallest value (0-based) of every pixel over a stack of 8-bit frames.
+
+    Bit by bit from the top: the answer has bit ``b`` set when at most ``k`` values lie
+    below the answer's higher bits with ``b`` set. Exact, and fast because it only counts.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (n, h, w), uint8
+    k : int
+        ``0 <= k < n``.
+
+    Returns
+    -------
+    ndarray, shape (h, w), uint8
+    """
+    n = frames.shape[0]
+    if not 0 <= k < n:
+        raise Zf3dError(f"kth_smallest_uint8: need 0 <= k < n, got k={k}, n={n}")
+    count = np.uint8 if n <= 255 else np.int64  # 8-bit counts are the fast case
+    value = np.zeros(frames.shape[1:], dtype=np.uint8)
+    for bit in range(7, -1, -1):
+        cand = value | np.uint8(1 << bit)
+        below = (frames < cand).sum(axis=0, dtype=count)
+        np.copyto(value, cand, where=below <= k)
+    return value
 
 
 def polarity(frames: np.ndarray, background: np.ndarray) -> str:
@@ -132,19 +214,63 @@ def foreground_mask(
 
 
 def mask_from_contrast(diff: np.ndarray, threshold: float, open_size: int = 2) -> np.ndarray:
-    """The foreground mask of :func:`foreground_mask` from a precomputed :func:`contrast`."""
+    """The foreground mask of :func:`foreground_mask` from a precomputed :func:`contrast`.
+
+    The morphology runs on the bands of rows that hold foreground (:func:`row_bands`, with
+    a margin wider than the kernels reach), not on the whole frame: the result is the same
+    and fish fill a quarter of the rows or less.
+    """
     # cv2.threshold on uint8 is several times faster than numpy's comparison + cast
     if diff.dtype == np.uint8 and threshold >= 0:
-        mask = cv2.threshold(diff, min(float(np.floor(threshold)), 255.0), 1, cv2.THRESH_BINARY)[1]
+        raw = cv2.threshold(diff, min(float(np.floor(threshold)), 255.0), 1, cv2.THRESH_BINARY)[1]
     else:
-        mask = (diff > threshold).astype(np.uint8)
-    if open_size > 1:
-        # erode and dilate with opposite anchors so that even-sized kernels do not shift
-        k = np.ones((open_size, open_size), np.uint8)
-        mask = cv2.erode(mask, k, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
-        mask = cv2.dilate(mask, k, anchor=(open_size - 1, open_size - 1))
-    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    return mask.astype(bool)
+        raw = (diff > threshold).astype(np.uint8)
+    mask = np.zeros_like(raw)
+    k = np.ones((open_size, open_size), np.uint8)
+    close = np.ones((3, 3), np.uint8)
+    # rows the opening (open_size - 1 each way) and the closing (2 each way) can reach
+    for r0, r1 in row_bands(raw, margin=open_size + 3):
+        band = raw[r0:r1]
+        if open_size > 1:
+            # erode and dilate with opposite anchors so that even-sized kernels do not shift
+            band = cv2.erode(band, k, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+            band = cv2.dilate(band, k, anchor=(open_size - 1, open_size - 1))
+        mask[r0:r1] = cv2.morphologyEx(band, cv2.MORPH_CLOSE, close)
+    return mask.view(bool)
+
+
+def row_bands(mask: np.ndarray, margin: int) -> list[tuple[int, int]]:
+    """Bands of rows that hold the nonzero pixels of a mask, each widened by ``margin`` rows.
+
+    Bands that would overlap or touch are merged, so every band begins and ends with at
+    least ``margin`` rows without nonzero pixels (except at the image border) and no
+    nonzero pixel lies outside the bands; band starts are even (OpenCV's connected
+    components scan rows in pairs, so labelling band by band numbers blobs as on the whole
+    image).
+
+    Parameters
+    ----------
+    mask : ndarray, shape (h, w), uint8
+    margin : int
+        Rows added above and below each run of nonzero rows (clipped to the image).
+
+    Returns
+    -------
+    list of (start, stop)
+        Row ranges, top to bottom, stop exclusive.
+    """
+    h = mask.shape[0]
+    # a row sum by cv2.reduce: 0.03 ms at 1280 x 1024 (its REDUCE_MAX: 1.7 ms)
+    rows = np.flatnonzero(cv2.reduce(mask, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel())
+    if not rows.size:
+        return []
+    starts = np.maximum(rows - margin, 0) // 2 * 2
+    stops = np.minimum(rows + margin + 1, h)
+    # a new band where a row's start lies past the end of everything before it
+    new = np.r_[True, starts[1:] > np.maximum.accumulate(stops)[:-1]]
+    first = np.flatnonzero(new)
+    ends = np.maximum.reduceat(stops, first)
+    return list(zip(starts[first].tolist(), ends.tolist(), strict=True))
 
 
 def contrast(frame: np.ndarray, background: np.ndarray, polarity: str) -> np.ndarray:
@@ -243,7 +369,7 @@ def ellipse_pca(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float, float, fl
     return cx + x0, cy + y0, major, minor, angle
 
 
-def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFrame]:
+def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, BlobTable]:
     """Connected components of a foreground mask with their PCA ellipses.
 
     Parameters
@@ -256,7 +382,7 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
     -------
     labels : ndarray, shape (h, w), int32
         0 = background, 1..k = kept blobs (renumbered contiguously).
-    blobs : DataFrame
+    blobs : BlobTable
         One row per kept blob, in label order: ``label, x, y`` (centroid, px), ``area`` (px),
         ``major, minor`` (full axes, px), ``angle`` (deg, (-90, 90]), ``skew`` and ``bend``
         (head / tail asymmetry and body bend along ``angle``, dimensionless and rad; see
@@ -265,8 +391,16 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise Zf3dError(f"mask: expected (height, width), got shape {mask.shape}")
-    mask8 = mask.astype(np.uint8, copy=False)
-    n_lab, lab = cv2.connectedComponents(mask8, connectivity=8, ltype=cv2.CV_32S)
+    mask8 = np.ascontiguousarray(mask.view(np.uint8) if mask.dtype == bool else mask, np.uint8)
+    # label band by band (the blobs fill a quarter of the rows or less), numbering on
+    lab = np.zeros(mask.shape, dtype=np.int32)
+    n_lab = 1
+    for r0, r1 in row_bands(mask8, margin=1):
+        n_b, lab_b = cv2.connectedComponents(mask8[r0:r1], connectivity=8, ltype=cv2.CV_32S)
+        if n_lab > 1:
+            lab_b[lab_b > 0] += n_lab - 1
+        lab[r0:r1] = lab_b
+        n_lab += n_b - 1
     # Everything below works on the foreground pixels only (a small share of the image):
     # cv2.findNonZero lists them far faster than a full-image scan.
     nz = cv2.findNonZero(mask8)
@@ -289,13 +423,13 @@ def find_blobs(mask: np.ndarray, min_area: int) -> tuple[np.ndarray, pd.DataFram
     return lab, _blob_rows(xs, ys, lv, k)
 
 
-def _empty_blobs() -> pd.DataFrame:
-    return pd.DataFrame({c: np.zeros(0) for c in BLOB_COLUMNS}).astype(
-        {"label": np.int32, "area": np.int64}
-    )
+def _empty_blobs() -> BlobTable:
+    ints = {"label": np.int32, "area": np.int64, "x0": np.int64, "y0": np.int64}
+    ints |= {"x1": np.int64, "y1": np.int64}
+    return BlobTable({c: np.zeros(0, dtype=ints.get(c, np.float64)) for c in BLOB_COLUMNS})
 
 
-def _blob_rows(xs: np.ndarray, ys: np.ndarray, lv: np.ndarray, k: int) -> pd.DataFrame:
+def _blob_rows(xs: np.ndarray, ys: np.ndarray, lv: np.ndarray, k: int) -> BlobTable:
     """Blob table from the foreground pixels ``(xs, ys)`` and their labels ``lv`` (0..k)."""
     on = lv > 0
     xs, ys, lv = xs[on].astype(np.int64), ys[on].astype(np.int64), lv[on]
@@ -320,7 +454,7 @@ def _blob_rows(xs: np.ndarray, ys: np.ndarray, lv: np.ndarray, k: int) -> pd.Dat
         cnt, bc(dx), bc(dy), bc(dx * dx), bc(dx * dy), bc(dy * dy)
     )
     skew, bend = _shape_moments(dx, dy, lv, cx, cy, angle, major, m)
-    return pd.DataFrame(
+    return BlobTable(
         {
             "label": np.arange(1, k + 1, dtype=np.int32),
             "x": cx + lo_x[1:],
@@ -368,7 +502,7 @@ def _shape_moments(dx, dy, lv, cx, cy, angle, major, m):
     return np.where(small, 0.0, skew), np.where(small, 0.0, bend)
 
 
-def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:
+def blob_table(labels: np.ndarray, k: int) -> BlobTable:
     """The blob table of a label image with labels 1..k (PCA ellipse per label).
 
     Parameters
@@ -379,7 +513,7 @@ def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:
 
     Returns
     -------
-    DataFrame
+    BlobTable
         As :func:`find_blobs`.
     """
     if k == 0:
@@ -393,12 +527,12 @@ def blob_table(labels: np.ndarray, k: int) -> pd.DataFrame:
 def split_blobs(
     diff: np.ndarray,
     labels: np.ndarray,
-    blobs: pd.DataFrame,
+    blobs: BlobTable | pd.DataFrame,
     threshold: float,
     big_area: float,
     min_area: int,
     levels: tuple[float, ...] = SPLIT_LEVELS,
-) -> tuple[np.ndarray, pd.DataFrame]:
+) -> tuple[np.ndarray, BlobTable | pd.DataFrame]:
     """Split blobs that hold touching fish at higher contrast thresholds.
 
     Fish that touch usually touch with their faint fins and tails; their dark bodies stay
@@ -429,7 +563,7 @@ def split_blobs(
         As :func:`find_blobs`; a split blob's first piece keeps its label, the others are
         numbered after the existing blobs.
     """
-    big = blobs["label"].to_numpy()[blobs["area"].to_numpy() >= big_area]
+    big = np.asarray(blobs["label"])[np.asarray(blobs["area"]) >= big_area]
     if big.size == 0:
         return labels, blobs
     labels = labels.copy()

@@ -5,11 +5,16 @@ import numpy as np
 import pytest
 
 from zf3d.detect import (
+    BLOB_COLUMNS,
+    BlobTable,
     ellipse_pca,
     estimate_background,
     find_blobs,
     foreground_mask,
+    kth_smallest_uint8,
+    mask_from_contrast,
     polarity,
+    row_bands,
 )
 from zf3d.errors import Zf3dError
 
@@ -61,7 +66,7 @@ def test_find_blobs_on_drawn_image():
     assert labels.dtype == np.int32
     assert len(blobs) == 2
     assert set(np.unique(labels)) == {0, 1, 2}
-    b = blobs.sort_values("x").reset_index(drop=True)
+    b = blobs.to_frame().sort_values("x").reset_index(drop=True)
     assert b.loc[0, "x"] == pytest.approx(40.0, abs=0.3)
     assert b.loc[1, "y"] == pytest.approx(80.0, abs=0.3)
     assert b.loc[0, "major"] == pytest.approx(30.0, rel=0.05)
@@ -69,7 +74,7 @@ def test_find_blobs_on_drawn_image():
     assert b.loc[0, "angle"] == pytest.approx(20.0, abs=2.0)
     assert b.loc[1, "angle"] == pytest.approx(-60.0, abs=2.0)
     # per-blob moments agree with ellipse_pca on the blob's own pixels
-    for _, row in blobs.iterrows():
+    for _, row in blobs.to_frame().iterrows():
         ys, xs = np.nonzero(labels == row["label"])
         ref = ellipse_pca(xs, ys)
         np.testing.assert_allclose(
@@ -99,6 +104,21 @@ def test_background_median_ignores_moving_blob():
     bg = estimate_background(frames)
     assert bg.dtype == np.float32 and bg.shape == (60, 100)
     assert np.abs(bg - 180).max() < 15
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 60, 300])
+def test_background_median_of_uint8_frames_equals_numpy(n):
+    rng = np.random.default_rng(n)
+    frames = rng.integers(0, 256, (n, 21, 19)).astype(np.uint8)
+    frames[:, 0, 0] = 255  # the extremes
+    frames[:, 0, 1] = 0
+    bg = estimate_background(frames)
+    np.testing.assert_array_equal(bg, np.median(frames, axis=0).astype(np.float32))
+    for k in {0, (n - 1) // 2, n - 1}:
+        ref = np.sort(frames, axis=0)[k]
+        np.testing.assert_array_equal(kth_smallest_uint8(frames, k), ref)
+    with pytest.raises(Zf3dError, match="k < n"):
+        kth_smallest_uint8(frames, n)
 
 
 def test_polarity_and_mask():
@@ -137,11 +157,11 @@ def test_split_blobs_separates_touching_bodies():
     mask = foreground_mask(img, bg, 25, "dark")
     labels, blobs = find_blobs(mask, 15)
     assert len(blobs) == 2
-    single = float(blobs["area"].min())
+    single = float(blobs["area"].min())  # columns are ndarrays
     lab2, b2 = split_blobs(diff, labels, blobs, 25, 1.5 * single, 15)
     assert len(b2) == 3
     assert (lab2 > 0).sum() == (labels > 0).sum()  # every pixel kept
-    xy = b2[["x", "y"]].to_numpy()
+    xy = b2.to_frame()[["x", "y"]].to_numpy()
     for want in ((40, 40), (80, 42)):
         assert np.min(np.hypot(*(xy - want).T)) < 3.0
     # the lone fish is not cut into body and tail, even when tried
@@ -175,7 +195,7 @@ def test_blob_skew_gives_head_and_bend_gives_turn_side(heading, kappa):
 
     _, blobs = find_blobs(_fish_mask(heading, kappa), 5)
     assert len(blobs) == 1
-    r = blobs.iloc[0]
+    r = blobs.to_frame().iloc[0]
     head = shape_head(np.array([r["angle"]]), np.array([r["skew"]]))[0]
     assert abs(wrap180(head - heading)) < 25.0  # the spine's mean direction, not the head's
     along = abs(wrap180(head - r["angle"])) <= 90.0
@@ -185,3 +205,64 @@ def test_blob_skew_gives_head_and_bend_gives_turn_side(heading, kappa):
     else:  # 40 px at 0.02 rad/px: an arc of 0.8 rad
         assert np.sign(bend) == np.sign(kappa)
         assert 0.4 < abs(bend) < 1.2
+
+
+def _sparse_contrast(seed, shape=(203, 157)):
+    """Blobs and speckle at random rows (odd and even, at the image borders too)."""
+    rng = np.random.default_rng(seed)
+    diff = np.zeros(shape, np.uint8)
+    for _ in range(6):
+        cy, cx = rng.integers(0, shape[0]), rng.integers(0, shape[1])
+        cv2.ellipse(diff, (int(cx), int(cy)), (int(rng.integers(2, 15)), 3), 30, 0, 360, 90, -1)
+    speck = rng.random(shape) < 0.002
+    diff[speck] = 60
+    return diff
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_morphology_and_labels_by_row_bands_equal_the_whole_image(seed):
+    diff = _sparse_contrast(seed)
+    raw = (diff > 25).astype(np.uint8)
+    for open_size in (1, 2, 3):
+        ref = raw
+        if open_size > 1:
+            k = np.ones((open_size, open_size), np.uint8)
+            ref = cv2.erode(ref, k, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+            ref = cv2.dilate(ref, k, anchor=(open_size - 1, open_size - 1))
+        ref = cv2.morphologyEx(ref, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        mask = mask_from_contrast(diff, 25, open_size)
+        np.testing.assert_array_equal(mask, ref.astype(bool))
+        # min_area 1 keeps every component: the labels are OpenCV's on the whole image
+        labels, blobs = find_blobs(mask, 1)
+        _, whole = cv2.connectedComponents(ref, connectivity=8, ltype=cv2.CV_32S)
+        np.testing.assert_array_equal(labels, whole)
+        assert len(blobs) == whole.max() > 0
+
+
+def test_row_bands_cover_the_rows_with_a_margin():
+    mask = np.zeros((40, 5), np.uint8)
+    mask[[0, 9, 10, 21, 39], 2] = 1
+    bands = row_bands(mask, margin=2)
+    # 0 -> 0..2; 9, 10 -> 6..12 (start even); 21 -> 18..23 ... rows 21 +-2 and 39 -2
+    assert bands == [(0, 3), (6, 13), (18, 24), (36, 40)]
+    assert row_bands(np.zeros((4, 4), np.uint8), 3) == []
+    # bands that overlap or touch merge (0..6, 4..16 and 16..27)
+    assert row_bands(mask, margin=5) == [(0, 27), (34, 40)]
+
+
+def test_blob_table_reads_like_a_frame_and_checks_its_columns():
+    mask = np.zeros((30, 40), bool)
+    mask[5:10, 5:20] = True
+    mask[20:25, 30:35] = True
+    _, blobs = find_blobs(mask, 5)
+    assert len(blobs) == 2 and "skew" in blobs and "nope" not in blobs
+    assert isinstance(blobs["x"], np.ndarray) and blobs["area"].tolist() == [75, 25]
+    frame = blobs.to_frame()
+    assert list(frame.columns) == BLOB_COLUMNS and len(frame) == 2
+    moved = blobs.replace(x=[1.0, 2.0], skew=np.nan)
+    assert moved["x"].tolist() == [1.0, 2.0] and np.isnan(moved["skew"]).all()
+    assert blobs["x"][0] != 1.0  # the original is unchanged
+    _, empty = find_blobs(np.zeros((5, 5), bool), 1)
+    assert len(empty) == 0 and list(empty.to_frame().columns) == BLOB_COLUMNS
+    with pytest.raises(Zf3dError, match="differ in length"):
+        BlobTable({"x": [1.0], "y": [1.0, 2.0]})
