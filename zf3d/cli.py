@@ -249,6 +249,12 @@ def cmd_track2d(a) -> None:
         log.info("%s: %d chunks joined and stitched -> %s", a.view, len(tables), out)
         return
     src = view_sources(exp)[a.view]
+    if exp.arena(a.view) is not None:
+        try:
+            src = src.masked(exp.arena(a.view))
+        except Zf3dError as err:
+            raise Zf3dError(f"{exp.root / 'experiment.yaml'}: arena {a.view}: {err}") from err
+        log.info("%s: tracking inside the arena of experiment.yaml only", a.view)
     t0 = time.perf_counter()
     if a.workers is not None:
         params["workers"] = a.workers

@@ -130,3 +130,47 @@ def test_cli_mono_detections_are_linked(tmp_path):
     assert sorted(out["id"].unique()) == [0, 1] and (out.groupby("frame").size() == 2).all()
     # each id stays on its line
     assert (out.groupby("id")["y"].std() < 1.0).all()
+
+
+def _arena_experiment(root, arena: str = "") -> None:
+    """One dark fish swimming inside x < 120 and a fish-sized dark blob that wanders about
+    outside it (x > 140): a neighbouring tank, say."""
+    import cv2
+
+    (root / "videos" / "top").mkdir(parents=True)
+    (root / "experiment.yaml").write_text(f"fish: 1\nviews: [top]\n{arena}")
+    for t in range(40):
+        img = np.full((100, 200), 200, np.uint8)
+        cv2.ellipse(img, (30 + 2 * t, 50), (10, 3), 0, 0, 360, 40, -1)
+        cv2.ellipse(img, (170, 20 + 2 * t), (10, 3), 90, 0, 360, 40, -1)
+        cv2.imwrite(str(root / "videos" / "top" / f"{t:04d}.png"), img)
+
+
+def test_arena_keeps_what_lies_outside_it_out_of_the_tracks(tmp_path, capsys):
+    import pandas as pd
+
+    _arena_experiment(tmp_path / "whole")
+    # without an arena, the second blob is a second fish: refused as more than declared
+    whole = ["track2d", str(tmp_path / "whole"), "--view", "top", "--out", str(tmp_path / "o")]
+    assert main(whole) == 2
+    assert "2 fish-sized blobs" in capsys.readouterr().err.strip().splitlines()[-1]
+    exp = tmp_path / "arena"
+    _arena_experiment(exp, "arena:\n  top: [[0, 0], [130, 0], [130, 100], [0, 100]]\n")
+    assert main(["track2d", str(exp), "--view", "top", "--out", str(exp / "out")]) == 0
+    out = pd.read_csv(exp / "out" / "tracks2d" / "top.csv")
+    assert len(out) == 40 and out["x"].max() < 120
+    np.testing.assert_allclose(out["x"], 30 + 2 * out["frame"], atol=1.0)
+
+
+def test_arena_errors_name_the_file_and_the_value(tmp_path, capsys):
+    bad = {
+        "arena:\n  side: [[0, 0], [10, 0], [10, 10]]\n": "arena names 'side'",
+        "arena:\n  top: [[0, 0], [300, 0], [10, 10]]\n": "[300.0, 0.0] lies outside the 200x100",
+    }
+    for i, (yml, msg) in enumerate(bad.items()):
+        root = tmp_path / f"e{i}"
+        _arena_experiment(root, yml)
+        assert main(["track2d", str(root), "--view", "top", "--out", str(root / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert msg in err and "experiment.yaml" in err, err
+        assert not (root / "out" / "tracks2d").exists()

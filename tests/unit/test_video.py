@@ -53,3 +53,23 @@ def test_window_numbers_frames_from_its_start(source):
 def test_window_outside_the_source_is_an_error(source, start, stop):
     with pytest.raises(Zf3dError, match="outside its 100 frames"):
         source.window(start, stop)
+
+
+def test_masked_source_zeroes_outside_the_arena_everywhere_it_reads(source):
+    arena = source.masked([[10, 5], [40, 5], [40, 30], [10, 30]])
+    outside = np.ones((48, 64), bool)
+    outside[5:31, 10:41] = False  # the filled polygon includes its edges
+    reads = [
+        *arena.frames(3, 5),
+        *arena.sample(3),
+        *arena.window(50, 60).frames(0, 1),
+        *pickle.loads(pickle.dumps(arena)).frames(0, 1),
+    ]
+    for f in reads:
+        assert not f[outside].any() and (f[~outside] > 0).all()
+    assert [_index(f[~outside]) for f in arena.frames(3, 5)] == [3, 4]
+    assert _index(next(iter(source))) == 0 and next(iter(source))[0, 0] > 0  # unchanged
+    with pytest.raises(Zf3dError, match="lies outside the 64x48 image"):
+        source.masked([[0, 0], [70, 0], [0, 10]])
+    with pytest.raises(Zf3dError, match=">= 3 points"):
+        source.masked([[0, 0], [10, 10]])

@@ -196,6 +196,10 @@ class Experiment:
                     return cand
         return None
 
+    def arena(self, view: str) -> list | None:
+        """The arena polygon ``[[x, y], ...]`` (px) of ``view`` from ``arena:``, or None."""
+        return (self.config.get("arena") or {}).get(view)
+
     def detections(self, view: str) -> Path | None:
         p = self.root / "detections" / f"{view}.csv"
         return p if p.is_file() else None
@@ -324,6 +328,12 @@ def load_experiment(path: str | Path) -> Experiment:
         views=list(views),
         config=cfg,
     )
+    for v in cfg.get("arena") or {}:
+        if v not in exp.views:
+            raise Zf3dError(
+                f"{ypath}: arena names {v!r}, not one of the views ({', '.join(exp.views)}); "
+                "remove it or fix the name"
+            )
     for v in exp.views:
         if exp.video(v) is None and exp.detections(v) is None:
             raise Zf3dError(

@@ -95,6 +95,7 @@ class FrameSource:
         self.fps: float | None = None
         self.offset = 0
         self._header_frames: int | None = None  # a video's frame count from its container
+        self._arena: np.ndarray | None = None  # (h, w) uint8, 255 inside; see masked()
         if self.path.is_dir():
             self._files = image_files(self.path)
             if not self._files:
@@ -156,6 +157,43 @@ class FrameSource:
         win.offset, win.n_frames = self.offset + start, stop - start
         return win
 
+    def masked(self, polygon: np.ndarray) -> FrameSource:
+        """The same frames with every pixel outside an arena polygon set to 0.
+
+        Outside the arena the background is then 0 as well, so nothing there is ever
+        foreground: reflections, the experimenter's hands or a neighbouring tank.
+
+        Parameters
+        ----------
+        polygon : array_like, shape (k, 2)
+            Arena outline ``(x, y)``, px, k >= 3, inside the image.
+
+        Raises
+        ------
+        Zf3dError
+            Fewer than 3 points, or points outside the image.
+        """
+        poly = np.asarray(polygon, dtype=np.float64)
+        w, h = self.size
+        if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3:
+            raise Zf3dError(
+                f"{self.path}: arena: expected >= 3 points [x, y], got {poly.tolist()!r}"
+            )
+        outside = (poly[:, 0] < 0) | (poly[:, 0] > w) | (poly[:, 1] < 0) | (poly[:, 1] > h)
+        if outside.any():
+            raise Zf3dError(
+                f"{self.path}: arena point {poly[outside][0].tolist()} lies outside the "
+                f"{w}x{h} image; give the outline in the video's pixels"
+            )
+        mask = np.zeros((h, w), dtype=np.uint8)
+        cv2.fillPoly(mask, [np.rint(poly).astype(np.int32)], 255)
+        src = copy.copy(self)
+        src._arena = mask
+        return src
+
+    def _mask(self, frame: np.ndarray) -> np.ndarray:
+        return frame if self._arena is None else cv2.bitwise_and(frame, self._arena)
+
     def __iter__(self) -> Iterator[np.ndarray]:
         """Yield frames in order as (height, width) uint8 arrays."""
         return self.frames()
@@ -181,7 +219,7 @@ class FrameSource:
                         f"{f}: image size {img.shape[1]}x{img.shape[0]} differs from the "
                         f"first image's {self.size[0]}x{self.size[1]}"
                     )
-                yield img
+                yield self._mask(img)
             return
         cap = cv2.VideoCapture(str(self.path))
         try:
@@ -194,7 +232,9 @@ class FrameSource:
                 if not ok:
                     self._ended_early(i)
                     return
-                yield frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+                yield self._mask(
+                    frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+                )
         finally:
             cap.release()
 
@@ -222,7 +262,7 @@ class FrameSource:
         wanted = np.linspace(0, self.n_frames - 1, n).round().astype(int) + self.offset
         wanted = set(wanted.tolist())
         if self._files is not None:
-            return np.stack([self._read_image(self._files[i]) for i in sorted(wanted)])
+            return np.stack([self._mask(self._read_image(self._files[i])) for i in sorted(wanted)])
         out = []
         cap = cv2.VideoCapture(str(self.path))
         try:
@@ -238,7 +278,8 @@ class FrameSource:
                 if not ok:
                     break
                 pos += 1
-                out.append(frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+                grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+                out.append(self._mask(grey))
         finally:
             cap.release()
         if not out:

@@ -28,6 +28,17 @@ properties:
       early). The views are tracked over the frames they share. Default, 0 for every view.
     propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
     additionalProperties: {type: integer, minimum: 0}
+  arena:
+    type: object
+    description: >-
+      The tank's outline per view, view -> polygon [[x, y], ...] in the video's pixels
+      (>= 3 points). Outside it nothing is tracked (reflections, hands, a neighbouring
+      tank). Default, the whole image.
+    propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
+    additionalProperties:
+      type: array
+      minItems: 3
+      items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
   board:
     type: object
     additionalProperties: false
