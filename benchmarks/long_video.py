@@ -2,7 +2,9 @@
 
 Generates two synthetic 1280 x 1024 top views with the same fish and motion model, one
 ``--minutes`` long and one a tenth of that, tracks each in its own process (default
-parameters), and prints a Markdown table: frames, track2d frames/s, peak resident memory,
+parameters), and prints a Markdown table: frames, decode-only and track2d frames/s and
+their ratio (on a long video the background sample seeks, so track2d decodes each frame
+once; on a short one it decodes the video twice), peak resident memory,
 the long run's memory relative to the short one, and MOTA / IDF1 / ID switches against the
 synthetic truth (8 px). From the measured per-frame figures it then estimates the memory
 of one hour of two-view 60 fps video through the workflow, where each view's track2d is
@@ -42,6 +44,26 @@ peak = max(resource.getrusage(w).ru_maxrss for w in (resource.RUSAGE_SELF, resou
 print(json.dumps({"fps": src.n_frames / dt, "frames": src.n_frames, "peak_mb": peak / 1024,
                   "rows": len(df), "ids": int(df["id"].nunique())}))
 """
+
+
+DECODE = """
+import json, sys, time
+from zf3d.io.video import FrameSource
+src = FrameSource(sys.argv[1]); n = 0; t0 = time.perf_counter()
+for frame in src:
+    n += 1
+print(json.dumps({"fps": n / (time.perf_counter() - t0)}))
+"""
+
+
+def _decode_fps(video: Path) -> float:
+    """Decode-only frames/s of the video (to grey, as track2d reads it), in its own process."""
+    r = subprocess.run(
+        [sys.executable, "-c", DECODE, str(video)], capture_output=True, text=True, cwd=REPO
+    )
+    if r.returncode:
+        raise SystemExit(f"decoding failed on {video}:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])["fps"]
 
 
 def _track(video: Path, fish: int, out: Path) -> dict:
@@ -92,6 +114,7 @@ def main() -> None:
             t_synth = time.perf_counter() - t0
             out = Path(tmp) / f"tracks{n}.csv"
             m = _track(exp / "videos" / "top.mp4", a.fish, out)
+            m["decode_fps"] = _decode_fps(exp / "videos" / "top.mp4")
             gt = pd.read_csv(exp / "gt" / "tracks2d" / "top.csv")
             ev = evaluate(pd.read_csv(out)[["frame", "id", "x", "y"]], gt, 8.0)
             rows.append((n, t_synth, m, ev))
@@ -105,13 +128,14 @@ def main() -> None:
         f"{time.strftime('%Y-%m-%d')}: `python benchmarks/long_video.py --minutes "
         f"{a.minutes:g} --fps {a.fps:g} --fish {a.fish}`",
         "",
-        "| frames | minutes | track2d frames/s | peak MB | peak / short run | MOTA | IDF1 | "
-        "ID switches | ids |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| frames | minutes | decode frames/s | track2d frames/s | ratio | peak MB | "
+        "peak / short run | MOTA | IDF1 | ID switches | ids |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for n, _, m, ev in rows:
         lines.append(
-            f"| {n} | {n / a.fps / 60:.1f} | {m['fps']:.1f} | {m['peak_mb']:.0f} | "
+            f"| {n} | {n / a.fps / 60:.1f} | {m['decode_fps']:.0f} | {m['fps']:.1f} | "
+            f"{m['fps'] / m['decode_fps']:.2f} | {m['peak_mb']:.0f} | "
             f"{m['peak_mb'] / m0['peak_mb']:.3f} | {ev['mota']:.3f} | {ev['idf1']:.3f} | "
             f"{ev['num_switches']} | {m['ids']} |"
         )

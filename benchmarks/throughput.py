@@ -4,11 +4,11 @@ Prints a table: decode-only frames/s (OpenCV, to grey), track2d frames/s (backgr
 sampling included), their ratio, the ratio with two chunks tracked in two processes
 (``chunk_frames`` = half the video, ``workers: 2``), and the peak resident memory of each measurement (each
 runs in its own process so the peaks do not mix). Also the GTSAM smoothing time per 1000
-frames per fish.
+frames per fish, and the wall time of the whole workflow on `make demo`'s example.
 
 Usage::
 
-    python benchmarks/throughput.py [--frames 300] [--skip-synth] [--out benchmarks/results.md]
+    python benchmarks/throughput.py [--frames 300] [--skip-synth] [--skip-demo] [--out FILE]
 
 Videos: synthetic 1280 x 1024 top views with 5 and 10 fish (generated into a temporary
 folder), and, when ../shared/data is present, fish100/sampleVideo.mp4 (~100 fish) and
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -71,10 +72,27 @@ def _run(code: str, *args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _demo_workflow(root: Path) -> float:
+    """Wall time (s) of the whole workflow on `make demo`'s example, generated into ``root``
+    (not timed) and run with ``snakemake --cores 2`` into ``root / "results"``."""
+    from zf3d.synth import make_experiment
+
+    exp = make_experiment(root / "demo", fish=5, frames=600, seed=1)
+    # the rules call the zf3d console script of this interpreter's environment
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
+           "--cores", "2", "--directory", str(root), "--quiet",
+           "--config", f"experiments={exp}", f"results={root / 'results'}"]  # fmt: skip
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300, help="frames per synthetic video")
     ap.add_argument("--skip-synth", action="store_true")
+    ap.add_argument("--skip-demo", action="store_true", help="do not time the demo workflow")
     ap.add_argument("--out", help="also write the table (Markdown) to this file")
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
@@ -105,9 +123,11 @@ def main() -> None:
         for name, path, n in videos:
             dec = _run(DECODE, path)
             trk = _run(TRACK, path, n, "{}")
-            # two chunks in two processes (each chunk also decodes the frames before it)
+            # two chunks in two processes (each chunk also decodes the frames before it);
+            # an overlap of a fifth of the video, so these short videos do split in two
             half = -(-dec["frames"] // 2)
-            par = _run(TRACK, path, n, json.dumps({"chunk_frames": half, "workers": 2}))
+            chunked = {"chunk_frames": half, "chunk_overlap": dec["frames"] // 5, "workers": 2}
+            par = _run(TRACK, path, n, json.dumps(chunked))
             rows.append(
                 (
                     name,
@@ -123,6 +143,7 @@ def main() -> None:
                 )
             )
         sm = _run(SMOOTH)
+        demo = None if a.skip_demo else _demo_workflow(Path(tmp) / "demo")
     lines = [
         f"zf3d throughput, {time.strftime('%Y-%m-%d')}, {sys.platform}, python {sys.version.split()[0]}",
         "",
@@ -139,6 +160,11 @@ def main() -> None:
         "",
         f"GTSAM smoothing: {sm['s_per_1000_frames_per_fish']:.3f} s per 1000 frames per fish",
     ]
+    if demo is not None:
+        lines.append(
+            f"Demo workflow (`make demo`'s example, 5 fish, 2 views x 600 frames, "
+            f"`snakemake --cores 2`): {demo:.0f} s wall time"
+        )
     text = "\n".join(lines)
     print(text)
     if a.out:
