@@ -59,6 +59,7 @@ from zf3d.kernels import (
     joint_means,
     label_fractions,
 )
+from zf3d.threads import prefetch
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +99,7 @@ OUTPUT_COLUMNS = [
 ]  # fmt: skip
 
 N_POINTS = 80  # sample points per particle ellipse
+DETECT_AHEAD = 4  # frames whose blobs are found ahead of the filter (in a thread)
 EXTRA_SLOT_PENALTY = 0.3  # score cost of each fish beyond a blob's area-estimated capacity
 PROXIMITY_BONUS = 0.05  # score for a blob near the fish's prediction (re-acquires lost fish)
 PROXIMITY_OFFSET = 0.01  # far blobs score slightly below 0
@@ -1344,6 +1346,10 @@ def track(
 
     odd_frames: list[int] = []
     observations = (detect(t, f) for t, f in enumerate(frames))
+    if not p["split_blobs"] or tracker.single is not None:
+        # detection does not depend on the filter's state: it runs a few frames ahead in
+        # its own thread, on the second core, while the filter works
+        observations = prefetch(observations, DETECT_AHEAD)
     df = _run(tracker, observations, p, n_frames, first_frame)
     if odd_frames:
         log.warning(

@@ -337,6 +337,33 @@ def test_track_synthetic_crossing():
     assert np.median(np.abs(wrap180(heads[5:] - gt_ang[5:]))) < 10.0
 
 
+def test_detection_ahead_in_a_thread_leaves_the_tracks_unchanged(monkeypatch):
+    """Blobs are found a few frames ahead in a thread (zf3d.threads.prefetch) unless
+    detection depends on the filter's state (split_blobs without the video's single fish)."""
+    import zf3d.track2d as t2d
+
+    frames, _, _ = _synthetic_video()
+    ahead = []
+
+    def spy(items, depth):
+        ahead.append(depth)
+        return t2d_prefetch(items, depth)
+
+    t2d_prefetch = t2d.prefetch
+    monkeypatch.setattr(t2d, "prefetch", spy)
+    threaded = track(frames, 3, {"particles": 150}, np.random.default_rng(0))
+    assert ahead == [t2d.DETECT_AHEAD]
+    monkeypatch.setattr(t2d, "prefetch", lambda items, depth: items)
+    inline = track(frames, 3, {"particles": 150}, np.random.default_rng(0))
+    pd.testing.assert_frame_equal(threaded, inline)
+
+    ahead.clear()
+    monkeypatch.setattr(t2d, "prefetch", spy)
+    bg = np.median(np.stack(frames[::6]), axis=0)
+    track(frames, 3, {"particles": 150, "split_blobs": True}, np.random.default_rng(0), bg)
+    assert ahead == [], "split_blobs reads the filter's area estimate: no detection ahead"
+
+
 def test_track_no_blobs_and_bad_input():
     frames, _, _ = _synthetic_video(20)
     bg = np.full((220, 320), 200.0, np.float32)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import copy
 import logging
-import queue
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +12,7 @@ import numpy as np
 
 from zf3d.errors import Zf3dError
 from zf3d.io.experiment import image_files
+from zf3d.threads import prefetch
 
 log = logging.getLogger(__name__)
 FPS_TOLERANCE = 0.001  # relative: container rates of one camera model agree closer than this
@@ -21,53 +20,6 @@ HEADER_SLACK = 2  # frames a container header may overstate its video by (warnin
 HEADER_SLACK_FRACTION = 0.001  # ... or this fraction of them, if more
 PREFETCH_FRAMES = 8  # frames decoded ahead in a thread (OpenCV releases the GIL)
 SEEK_MIN_GAP = 250  # sample(): seek rather than decode through gaps longer than this
-
-
-def prefetch(frames: Iterator[np.ndarray], depth: int = PREFETCH_FRAMES) -> Iterator[np.ndarray]:
-    """Run a frame iterator in a background thread, ``depth`` frames ahead.
-
-    Decoding then overlaps the caller's work on a second core. Exceptions of the
-    iterator are re-raised in the caller; closing the returned generator stops the thread.
-    """
-    q: queue.Queue = queue.Queue(maxsize=max(int(depth), 1))
-    stop = threading.Event()
-    done = object()
-
-    def put(item) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def work() -> None:
-        try:
-            for f in frames:
-                if not put(f):
-                    return
-            put(done)
-        except BaseException as exc:  # handed to the consumer
-            put(exc)
-        finally:
-            close = getattr(frames, "close", None)
-            if close is not None:
-                close()
-
-    thread = threading.Thread(target=work, name="zf3d-decode", daemon=True)
-    thread.start()
-    try:
-        while True:
-            item = q.get()
-            if item is done:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        thread.join()
 
 
 class FrameSource:
@@ -206,7 +158,7 @@ class FrameSource:
         decoding, which is far faster than tracking. Decoding runs in a thread, a few
         frames ahead (:func:`prefetch`).
         """
-        return prefetch(self._frames(start, stop))
+        return prefetch(self._frames(start, stop), PREFETCH_FRAMES)
 
     def _frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         stop = self.n_frames if stop is None else min(stop, self.n_frames)
