@@ -172,6 +172,26 @@ def cmd_calibrate(a) -> None:
     log.info("wrote %s", out / "calibration.yaml")
 
 
+ARENA_SAMPLE_FRAMES = 30  # frames whose median shows the wall for arena "auto"
+
+
+def _arena(exp, view: str, src):
+    """The arena polygon of ``view`` (shape (k, 2), px) or None: experiment.yaml's polygon,
+    or for ``"auto"`` the round wall found in the median of a sample of ``src``'s frames.
+    Errors name experiment.yaml."""
+    import numpy as np
+
+    from zf3d.detect import arena_polygon, estimate_background
+
+    arena = exp.arena(view)
+    if arena is None:
+        return None
+    where = f"{exp.root / 'experiment.yaml'}: arena {view}"
+    if arena != "auto":
+        return np.asarray(arena, dtype=np.float64)
+    return arena_polygon(estimate_background(src.sample(ARENA_SAMPLE_FRAMES)), where)
+
+
 def _read_any_calibration(path: Path):
     """A calibration in any format zf3d reads: calibration.yaml, anipose .toml, 3D-ZeF folder."""
     if path.is_dir():
@@ -249,9 +269,10 @@ def cmd_track2d(a) -> None:
         log.info("%s: %d chunks joined and stitched -> %s", a.view, len(tables), out)
         return
     src = view_sources(exp)[a.view]
-    if exp.arena(a.view) is not None:
+    arena = _arena(exp, a.view, src)
+    if arena is not None:
         try:
-            src = src.masked(exp.arena(a.view))
+            src = src.masked(arena)
         except Zf3dError as err:
             raise Zf3dError(f"{exp.root / 'experiment.yaml'}: arena {a.view}: {err}") from err
         log.info("%s: tracking inside the arena of experiment.yaml only", a.view)
@@ -303,6 +324,7 @@ def cmd_overlay(a) -> None:
         scale=a.scale,
         fps=exp.fps,
         name=str(a.tracks2d),
+        arena=_arena(exp, a.view, src),
     )
     dt = time.perf_counter() - t0
     log.info(

@@ -35,6 +35,14 @@ BLOB_COLUMNS = [
 ]
 SPLIT_LEVELS = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0)  # threshold multipliers tried on a merged blob
 MEDIAN_BLOCK_ROWS = 8  # rows per block of the background median (fastest of 8 / 32 / 128)
+# arena 'auto' (find_round_arena): radius bounds as fractions of the image sides, the
+# Hough transform's circularity threshold (0..1, 1 = perfect circle), the outward slack as
+# a fraction of the radius, and the vertices of the resulting polygon
+ARENA_MIN_RADIUS = 0.25
+ARENA_MAX_RADIUS = 0.6
+ARENA_CIRCULARITY = 0.8
+ARENA_SLACK = 0.01
+ARENA_POINTS = 360
 
 
 class BlobTable:
@@ -175,6 +183,83 @@ def polarity(frames: np.ndarray, background: np.ndarray) -> str:
     bright = float(np.percentile(diff, 99.9))
     dark = float(np.percentile(-diff, 99.9))
     return "dark" if dark >= bright else "bright"
+
+
+def find_round_arena(background: np.ndarray) -> tuple[float, float, float] | None:
+    """The wall of a round arena in a background image.
+
+    OpenCV's gradient Hough transform (``HOUGH_GRADIENT_ALT``, which scores how complete
+    and circular each edge curve is) on the lightly blurred background, for circles of a
+    radius between :data:`ARENA_MIN_RADIUS` x the shorter and :data:`ARENA_MAX_RADIUS` x
+    the longer image side; the largest one found.
+
+    Parameters
+    ----------
+    background : ndarray, shape (h, w)
+        Background image (any numeric type; rounded to uint8).
+
+    Returns
+    -------
+    (x, y, r) : tuple of float, or None
+        Centre and radius, px; None when the image shows no such circle (a rectangular
+        tank, or the wall out of view).
+    """
+    bg = np.clip(np.rint(np.asarray(background, dtype=np.float64)), 0, 255).astype(np.uint8)
+    if bg.ndim != 2:
+        raise Zf3dError(f"find_round_arena: expected a (h, w) image, got shape {bg.shape}")
+    h, w = bg.shape
+    circles = cv2.HoughCircles(
+        cv2.GaussianBlur(bg, (0, 0), 2.0),
+        cv2.HOUGH_GRADIENT_ALT,
+        dp=1.5,
+        minDist=min(h, w) / 4,
+        param1=60,  # Canny's upper threshold, grey levels per pixel
+        param2=ARENA_CIRCULARITY,
+        minRadius=int(ARENA_MIN_RADIUS * min(h, w)),
+        maxRadius=int(ARENA_MAX_RADIUS * max(h, w)),
+    )
+    if circles is None:
+        return None
+    x, y, r = max(circles[0], key=lambda c: c[2])
+    return float(x), float(y), float(r)
+
+
+def arena_polygon(background: np.ndarray, where: str = "background") -> np.ndarray:
+    """The outline of the round arena of a background image, as a polygon for
+    :meth:`zf3d.io.video.FrameSource.masked`.
+
+    The circle of :func:`find_round_arena`, widened by :data:`ARENA_SLACK` of its radius
+    so that the whole wall (and a fish touching it) lies inside, cut to the image.
+
+    Parameters
+    ----------
+    background : ndarray, shape (h, w)
+    where : str
+        Names the image in the error message (a view, an experiment).
+
+    Returns
+    -------
+    ndarray, shape (ARENA_POINTS, 2)
+        ``(x, y)`` vertices, px.
+
+    Raises
+    ------
+    Zf3dError
+        No round arena in the image.
+    """
+    found = find_round_arena(background)
+    if found is None:
+        raise Zf3dError(
+            f"{where}: arena 'auto' found no round arena wall in the background; give the "
+            "tank's outline as a polygon instead, arena: {VIEW: [[x, y], ...]}"
+        )
+    x, y, r = found
+    log.info("%s: round arena wall at (%.1f, %.1f) px, radius %.1f px", where, x, y, r)
+    h, w = np.shape(background)
+    t = np.linspace(0.0, 2.0 * np.pi, ARENA_POINTS, endpoint=False)
+    rr = r * (1.0 + ARENA_SLACK)
+    poly = np.stack([x + rr * np.cos(t), y + rr * np.sin(t)], axis=1)
+    return np.clip(poly, 0.0, [w, h])
 
 
 def foreground_mask(

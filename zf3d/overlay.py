@@ -39,6 +39,7 @@ _ONE = 1 << _SHIFT
 _LIMIT = 1e5  # px; keeps wild coordinates inside cv2's int range
 _AA = cv2.LINE_AA
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
+ARENA_COLOUR = (160, 160, 160)  # BGR: the arena outline, apart from every id's colour
 
 
 def id_colour(fid: int) -> tuple[int, int, int]:
@@ -143,6 +144,7 @@ def draw_frame(
     trail_rows: pd.DataFrame | None = None,
     trail: int = 30,
     scale: float = 1.0,
+    arena: np.ndarray | None = None,
 ) -> np.ndarray:
     """Draw the fish of one frame on a copy of ``image``.
 
@@ -167,6 +169,8 @@ def draw_frame(
     scale : float
         Output size / input size; the image is resized first and the fish drawn at
         ``scale`` times their coordinates, so lines and text stay sharp.
+    arena : ndarray, shape (k, 2), optional
+        The arena outline tracked inside (px), drawn as a thin grey line.
 
     Returns
     -------
@@ -201,6 +205,9 @@ def draw_frame(
     if frame is None and len(rows):
         frame = int(rows["frame"].iloc[0])
 
+    if arena is not None:
+        outline = np.rint(np.asarray(arena, dtype=np.float64) * s * _ONE).astype(np.int32)
+        cv2.polylines(img, [outline], True, ARENA_COLOUR, max(1, thick - 1), _AA, _SHIFT)
     if trail_rows is not None and trail > 0 and frame is not None:
         _draw_trails(img, trail_rows, int(frame), int(trail), s, thick)
 
@@ -255,6 +262,7 @@ def write_overlay(
     scale: float = 1.0,
     fps: float | None = None,
     name: str = "tracks",
+    arena: np.ndarray | None = None,
 ) -> dict:
     """Write the overlay video of ``tracks`` on ``source``, and a PNG still of its middle frame.
 
@@ -281,6 +289,8 @@ def write_overlay(
         Frame rate of the output, 1/s (default: the source's, else 30).
     name : str
         How to call the table in messages (its file name).
+    arena : ndarray, shape (k, 2), optional
+        The arena outline (px), drawn on every frame.
 
     Returns
     -------
@@ -369,6 +379,7 @@ def write_overlay(
                     trail_rows=tracks.iloc[t0:b],
                     trail=trail,
                     scale=scale,
+                    arena=arena,
                 )
                 writer.write(drawn)
                 written += 1

@@ -1,5 +1,7 @@
 """Tests of zf3d.detect: background, polarity, mask, PCA ellipses, blobs."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -7,9 +9,11 @@ import pytest
 from zf3d.detect import (
     BLOB_COLUMNS,
     BlobTable,
+    arena_polygon,
     ellipse_pca,
     estimate_background,
     find_blobs,
+    find_round_arena,
     foreground_mask,
     kth_smallest_uint8,
     mask_from_contrast,
@@ -17,6 +21,8 @@ from zf3d.detect import (
     row_bands,
 )
 from zf3d.errors import Zf3dError
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
 def _ellipse_mask(shape, centre, axes_full, angle):
@@ -266,3 +272,46 @@ def test_blob_table_reads_like_a_frame_and_checks_its_columns():
     assert len(empty) == 0 and list(empty.to_frame().columns) == BLOB_COLUMNS
     with pytest.raises(Zf3dError, match="differ in length"):
         BlobTable({"x": [1.0], "y": [1.0, 2.0]})
+
+
+def _arena_background(rng, shape=(280, 320), wall=None, rect=None) -> np.ndarray:
+    """A noisy grey background, with a round wall ``(x, y, r)`` or a rectangular tank."""
+    img = np.full(shape, 180.0)
+    if wall is not None:
+        cv2.circle(img, wall[:2], wall[2], 90, 4)
+    if rect is not None:
+        cv2.rectangle(img, rect[:2], rect[2:], 90, 4)
+    return np.clip(img + rng.normal(0, 3, shape), 0, 255)
+
+
+@pytest.mark.parametrize("wall", [(150, 130, 100), (170, 140, 125), (140, 150, 80)])
+def test_round_arena_is_found_where_its_wall_is(wall):
+    bg = _arena_background(np.random.default_rng(1), wall=wall)
+    x, y, r = find_round_arena(bg)
+    assert np.hypot(x - wall[0], y - wall[1]) < 2.0 and abs(r - wall[2]) < 2.0
+    poly = arena_polygon(bg)
+    # the outline runs just outside the wall (1 % slack) and stays in the image
+    d = np.hypot(poly[:, 0] - x, poly[:, 1] - y)
+    inside = (poly[:, 0] > 0) & (poly[:, 0] < 320) & (poly[:, 1] > 0) & (poly[:, 1] < 280)
+    np.testing.assert_allclose(d[inside], 1.01 * r, rtol=1e-9)
+    assert poly.min() >= 0 and (poly.max(axis=0) <= [320, 280]).all()
+
+
+def test_no_round_arena_in_a_rectangular_tank_is_an_error_that_says_what_to_do():
+    bg = _arena_background(np.random.default_rng(2), rect=(20, 20, 300, 260))
+    assert find_round_arena(bg) is None
+    assert find_round_arena(_arena_background(np.random.default_rng(3))) is None
+    msg = r"exp/experiment.yaml: arena top: .*no round arena.*polygon"
+    with pytest.raises(Zf3dError, match=msg):
+        arena_polygon(bg, "exp/experiment.yaml: arena top")
+
+
+@pytest.mark.skipif(not (DATA / "fish100").is_dir(), reason=f"no real data at {DATA}")
+def test_round_arena_of_the_fish100_video():
+    from zf3d.io.video import FrameSource
+
+    video = DATA / "fish100" / "sampleVideo.mp4"
+    x, y, r = find_round_arena(estimate_background(FrameSource(video).sample(30)))
+    # the wall of its round arena (measured on the shipped background image, by eye and
+    # with the same transform): centre (508, 536), radius 491 px of 1024 x 1024
+    assert np.hypot(x - 508, y - 536) < 5 and abs(r - 491) < 5

@@ -1,4 +1,5 @@
 import json
+import re
 
 import cv2
 import numpy as np
@@ -8,6 +9,7 @@ from zf3d.cli import main
 from zf3d.errors import Zf3dError
 from zf3d.io.experiment import find_experiments, load_experiment
 from zf3d.io.video import FrameSource
+from zf3d.overlay import ARENA_COLOUR
 
 
 def _video(path, n=3, size=(32, 24)):
@@ -160,6 +162,59 @@ def test_arena_keeps_what_lies_outside_it_out_of_the_tracks(tmp_path, capsys):
     out = pd.read_csv(exp / "out" / "tracks2d" / "top.csv")
     assert len(out) == 40 and out["x"].max() < 120
     np.testing.assert_allclose(out["x"], 30 + 2 * out["frame"], atol=1.0)
+
+
+def _round_arena_experiment(root) -> None:
+    """A round tank (wall centre (100, 100), radius 80 px) with one fish inside, and a
+    fish-sized blob wandering outside it along the image's left edge."""
+    import cv2
+
+    (root / "videos" / "top").mkdir(parents=True)
+    (root / "experiment.yaml").write_text("fish: 1\nviews: [top]\narena: {top: auto}\n")
+    rng = np.random.default_rng(0)
+    for t in range(40):
+        img = np.full((200, 200), 200.0)
+        cv2.circle(img, (100, 100), 80, 120, 3)
+        cv2.ellipse(img, (50 + 2 * t, 100), (10, 3), 0, 0, 360, 40, -1)
+        cv2.ellipse(img, (8, 20 + 4 * t), (6, 3), 90, 0, 360, 40, -1)
+        img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(root / "videos" / "top" / f"{t:04d}.png"), img)
+
+
+def test_arena_auto_finds_the_round_tank_and_tracks_inside_it(tmp_path, capsys):
+    import pandas as pd
+
+    exp = tmp_path / "round"
+    _round_arena_experiment(exp)
+    out = tmp_path / "out"
+    assert main(["track2d", str(exp), "--view", "top", "--out", str(out)]) == 0
+    found = re.search(
+        r"round arena wall at \(([\d.]+), ([\d.]+)\) px, radius ([\d.]+)", capsys.readouterr().err
+    )
+    assert found, "the log gives the wall found"
+    np.testing.assert_allclose([float(v) for v in found.groups()], [100, 100, 80], atol=2.0)
+    tracks = pd.read_csv(out / "tracks2d" / "top.csv")
+    assert len(tracks) == 40
+    np.testing.assert_allclose(tracks["x"], 50 + 2 * tracks["frame"], atol=1.0)
+    # the overlay draws the same outline (grey) around the tank
+    video = out / "overlay_top.mp4"
+    args = ["overlay", str(exp), str(out / "tracks2d" / "top.csv"), "--view", "top"]
+    assert main([*args, "--out", str(video)]) == 0
+    still = cv2.imread(str(video.with_suffix(".png")))
+    ring = still[100, 180 : 183 + 1].astype(int)  # the wall's right-hand side, +1 % slack
+    assert (np.abs(ring - ARENA_COLOUR).sum(axis=1) < 40).any(), ring
+    # the whole image without the arena: the outside blob is a second fish, refused
+    (exp / "experiment.yaml").write_text("fish: 1\nviews: [top]\n")
+    assert main(["track2d", str(exp), "--view", "top", "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_arena_auto_without_a_round_tank_says_what_to_give_instead(tmp_path, capsys):
+    root = tmp_path / "rect"
+    _arena_experiment(root, "arena: {top: auto}\n")
+    assert main(["track2d", str(root), "--view", "top", "--out", str(root / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "experiment.yaml: arena top" in err and "no round arena" in err and "[[x, y]" in err
+    assert not (root / "out" / "tracks2d").exists()
 
 
 def test_arena_errors_name_the_file_and_the_value(tmp_path, capsys):

@@ -196,8 +196,9 @@ class Experiment:
                     return cand
         return None
 
-    def arena(self, view: str) -> list | None:
-        """The arena polygon ``[[x, y], ...]`` (px) of ``view`` from ``arena:``, or None."""
+    def arena(self, view: str) -> list | str | None:
+        """The arena of ``view`` from ``arena:``: a polygon ``[[x, y], ...]`` (px), ``"auto"``
+        (a round arena found in the background, :func:`zf3d.detect.arena_polygon`), or None."""
         return (self.config.get("arena") or {}).get(view)
 
     def detections(self, view: str) -> Path | None:

@@ -32,13 +32,17 @@ properties:
     type: object
     description: >-
       The tank's outline per view, view -> polygon [[x, y], ...] in the video's pixels
-      (>= 3 points). Outside it nothing is tracked (reflections, hands, a neighbouring
-      tank). Default, the whole image.
+      (>= 3 points), or "auto": the wall of a round arena found in the view's background
+      (a circle, by a Hough transform; an error if there is none). Outside it nothing is
+      tracked (reflections, hands, a neighbouring tank); overlays draw it. Default, the
+      whole image.
     propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
     additionalProperties:
-      type: array
-      minItems: 3
-      items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+      oneOf:
+        - type: array
+          minItems: 3
+          items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+        - const: auto
   board:
     type: object
     additionalProperties: false
