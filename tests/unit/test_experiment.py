@@ -221,6 +221,7 @@ def test_arena_errors_name_the_file_and_the_value(tmp_path, capsys):
     bad = {
         "arena:\n  side: [[0, 0], [10, 0], [10, 10]]\n": "arena names 'side'",
         "arena:\n  top: [[0, 0], [300, 0], [10, 10]]\n": "[300.0, 0.0] lies outside the 200x100",
+        "arena:\n  top: round\n": "arena/top: 'round'; expected a polygon [[x, y], ...] of >= 3",
     }
     for i, (yml, msg) in enumerate(bad.items()):
         root = tmp_path / f"e{i}"

@@ -106,6 +106,12 @@ def validate(data: dict, schema_: dict, path: Path) -> None:
         raise Zf3dError(
             f"{path}: {message} at {one_line(where, 100)}; allowed keys: {', '.join(allowed)}"
         )
+    if err.validator in ("oneOf", "anyOf") and "description" in err.schema:
+        # a value of several accepted forms: say which forms, not which sub-schema failed
+        got = one_line(repr(err.instance), 80)
+        raise Zf3dError(
+            f"{path}: {one_line(where, 100)}: {got}; expected {err.schema['description']}"
+        )
     if err.validator == "required":
         if err.path:  # a required key of a nested mapping (e.g. world references)
             raise Zf3dError(f"{path}: {one_line(where, 100)}: {message}; add it")

@@ -38,6 +38,7 @@ properties:
       whole image.
     propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
     additionalProperties:
+      description: "a polygon [[x, y], ...] of >= 3 points (px), or auto (a round tank)"
       oneOf:
         - type: array
           minItems: 3
