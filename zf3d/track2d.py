@@ -1089,6 +1089,10 @@ class ParticleTracker:
             short,
             BROAD_FRACTION,
         )
+        # a fish is somewhere in the image: a coasting fish's particles (no blob holds them
+        # back) would otherwise drift off it with their velocity
+        h, w = labels.shape
+        np.clip(self.pos, 0.0, [w - 1.0, h - 1.0], out=self.pos)
 
         # ---- score particles against blobs, assign fish to blobs
         plab, on_label = ellipse_labels(

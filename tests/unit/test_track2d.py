@@ -364,6 +364,20 @@ def test_detection_ahead_in_a_thread_leaves_the_tracks_unchanged(monkeypatch):
     assert ahead == [], "split_blobs reads the filter's area estimate: no detection ahead"
 
 
+def test_a_fish_that_swims_out_of_the_image_coasts_inside_it():
+    """A fish swims out over the right edge at 5 px/frame: it coasts, and its estimate
+    (every particle) stays in the image instead of running on with its velocity."""
+    frames = []
+    for t in range(40):
+        img = np.full((100, 160), 200, np.uint8)
+        cv2.ellipse(img, (40 + 5 * t, 50), (10, 3), 0, 0, 360, 40, -1)
+        frames.append(img)
+    bg = np.full((100, 160), 200.0)
+    df = track(frames, 1, {"particles": 100}, np.random.default_rng(0), bg)
+    assert df["coasting"].iloc[30:].all()
+    assert df["x"].between(0, 159).all() and df["y"].between(0, 99).all(), df["x"].max()
+
+
 def test_track_no_blobs_and_bad_input():
     frames, _, _ = _synthetic_video(20)
     bg = np.full((220, 320), 200.0, np.float32)
