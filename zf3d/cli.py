@@ -88,6 +88,14 @@ def cmd_check(a) -> None:
         src = sources[v]
         views[v] = {"video": str(src.path), "frames": src.n_frames, "first_frame": src.offset,
                     "fps": src.fps, "size_px": list(src.size)}  # fmt: skip
+        arena = _arena(exp, v, src)  # a bad polygon, or no round wall for "auto": an error
+        if arena is not None:
+            lo, hi = arena.min(axis=0), arena.max(axis=0)
+            views[v]["arena"] = {
+                "from": "auto" if exp.arena(v) == "auto" else "polygon",
+                "points": len(arena),
+                "bounds_px": [round(float(c), 1) for c in (*lo, *hi)],
+            }
     given = (exp.root / "calibration.yaml").is_file()
     summary = {
         "experiment": str(exp.root),
@@ -177,8 +185,8 @@ ARENA_SAMPLE_FRAMES = 30  # frames whose median shows the wall for arena "auto"
 
 def _arena(exp, view: str, src):
     """The arena polygon of ``view`` (shape (k, 2), px) or None: experiment.yaml's polygon,
-    or for ``"auto"`` the round wall found in the median of a sample of ``src``'s frames.
-    Errors name experiment.yaml."""
+    or for ``"auto"`` the round wall found in the median of a sample of ``src``'s frames;
+    checked against the video's image. Errors name experiment.yaml."""
     import numpy as np
 
     from zf3d.detect import arena_polygon, estimate_background
@@ -187,9 +195,15 @@ def _arena(exp, view: str, src):
     if arena is None:
         return None
     where = f"{exp.root / 'experiment.yaml'}: arena {view}"
-    if arena != "auto":
-        return np.asarray(arena, dtype=np.float64)
-    return arena_polygon(estimate_background(src.sample(ARENA_SAMPLE_FRAMES)), where)
+    if arena == "auto":
+        poly = arena_polygon(estimate_background(src.sample(ARENA_SAMPLE_FRAMES)), where)
+    else:
+        poly = np.asarray(arena, dtype=np.float64)
+    try:
+        src.masked(poly)
+    except Zf3dError as err:
+        raise Zf3dError(f"{where}: {err}") from err
+    return poly
 
 
 def _read_any_calibration(path: Path):
@@ -271,10 +285,7 @@ def cmd_track2d(a) -> None:
     src = view_sources(exp)[a.view]
     arena = _arena(exp, a.view, src)
     if arena is not None:
-        try:
-            src = src.masked(arena)
-        except Zf3dError as err:
-            raise Zf3dError(f"{exp.root / 'experiment.yaml'}: arena {a.view}: {err}") from err
+        src = src.masked(arena)
         log.info("%s: tracking inside the arena of experiment.yaml only", a.view)
     t0 = time.perf_counter()
     if a.workers is not None:

@@ -217,6 +217,23 @@ def test_arena_auto_without_a_round_tank_says_what_to_give_instead(tmp_path, cap
     assert not (root / "out" / "tracks2d").exists()
 
 
+def test_check_reports_the_arena_and_refuses_a_bad_one_before_the_run(tmp_path, capsys):
+    import yaml
+
+    exp = tmp_path / "round"
+    _round_arena_experiment(exp)
+    assert main(["check", str(exp), "--out", str(tmp_path / "check.yaml")]) == 0
+    arena = yaml.safe_load((tmp_path / "check.yaml").read_text())["views"]["top"]["arena"]
+    assert arena["from"] == "auto" and arena["points"] == 360
+    # the wall at (100, 100), radius 80, with 1 % slack
+    np.testing.assert_allclose(arena["bounds_px"], [19.2, 19.2, 180.8, 180.8], atol=2.5)
+    bad = tmp_path / "rect"
+    _arena_experiment(bad, "arena:\n  top: [[0, 0], [300, 0], [10, 10]]\n")
+    assert main(["check", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "experiment.yaml: arena top" in err and "lies outside the 200x100" in err, err
+
+
 def test_arena_errors_name_the_file_and_the_value(tmp_path, capsys):
     bad = {
         "arena:\n  side: [[0, 0], [10, 0], [10, 10]]\n": "arena names 'side'",
