@@ -17,6 +17,8 @@ rule overlay:
     input:
         tracks="{out}/tracks2d/{view}.csv",
         video=lambda w: wf.video_input(TARGETS[w.out], w.view),
+        # the arena drawn comes from experiment.yaml
+        exp=lambda w: f"{wf.exp_dir(TARGETS[w.out])}/experiment.yaml",
     output:
         video="{out}/overlay/{view}.mp4",
         still="{out}/overlay/{view}.png",
