@@ -149,12 +149,16 @@ def evaluate(
     -------
     dict
         Metric name (``mota``, ``idf1``, ``num_switches``, ...) to value; plus ``dims``
-        (2 or 3) and ``threshold``. MOTP is the mean distance of matches (mm or px).
+        (2 or 3) and ``threshold``. MOTP is the mean distance of matches (mm or px);
+        ``rmse`` their root mean square (None without a match).
     """
     acc = accumulate(result, gt, threshold, frames=frames, n_objects=n_objects)
     mh = mm.metrics.create()
     summary = mh.compute(acc, metrics=list(METRICS), name="result")
     out = {k: _plain(summary.loc["result", k]) for k in METRICS}
+    ev = acc.mot_events
+    d = ev.loc[ev["Type"].isin(["MATCH", "SWITCH"]), "D"].to_numpy(float)
+    out["rmse"] = float(np.sqrt(np.mean(d**2))) if d.size else None
     out["dims"] = len(position_columns(result, gt))
     out["threshold"] = float(threshold)
     return out

@@ -246,7 +246,7 @@ def build_report(
 
     if evaluation:
         parts.append("<h2>Evaluation against the ground truth</h2>")
-        keys = ["mota", "motp", "idf1", "num_switches", "num_false_positives", "num_misses"]
+        keys = ["mota", "motp", "rmse", "idf1", "num_switches", "num_false_positives", "num_misses"]
         rows = [
             {"tracks": k, **{m: v.get(m) for m in keys}, "threshold": v.get("threshold")}
             for k, v in evaluation.items()

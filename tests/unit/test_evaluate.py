@@ -30,6 +30,16 @@ def test_motp_is_a_distance_not_a_squared_distance():
     assert m["motp"] == pytest.approx(3.0)  # squared would be 9
 
 
+def test_rmse_of_the_matched_distances():
+    gt = _tracks(n_frames=4, n_ids=1)
+    res = gt.copy()
+    res["x"] += [1.0, 3.0, 5.0, 20.0]  # the last one is beyond the threshold: not matched
+    m = evaluate(res, gt, threshold=10)
+    assert m["motp"] == pytest.approx(3.0)
+    assert m["rmse"] == pytest.approx(np.sqrt((1 + 9 + 25) / 3))
+    assert evaluate(res.iloc[3:], gt, threshold=10)["rmse"] is None
+
+
 def test_beyond_threshold_is_miss_and_false_positive():
     gt = _tracks(n_frames=4, n_ids=1)
     m = evaluate(_tracks(n_frames=4, n_ids=1, offset=11.0), gt, threshold=10)
