@@ -78,6 +78,7 @@ DEFAULTS: dict = {
     "motion_model": "hybrid",
     "split_blobs": False,
     "detection_size_px": 12.0,
+    "detection_sigma_px": 1.0,
     "chunk_frames": 0,
     "chunk_overlap": 300,
     "workers": 1,
@@ -163,6 +164,7 @@ def params_with_defaults(params: dict | None) -> dict:
         ("motion_model", p["motion_model"] in MOTION_MODELS, "hybrid or uniform"),
         ("split_blobs", isinstance(p["split_blobs"], bool), "true or false"),
         ("detection_size_px", float(p["detection_size_px"]) > 0, "> 0"),
+        ("detection_sigma_px", float(p["detection_sigma_px"]) > 0, "> 0"),
         ("chunk_frames", int(p["chunk_frames"]) >= 0, "an integer >= 0 (0: no chunks)"),
         ("chunk_overlap", int(p["chunk_overlap"]) >= 1, "an integer >= 1"),
         ("workers", int(p["workers"]) >= 1, "an integer >= 1"),
@@ -956,6 +958,9 @@ class ParticleTracker:
                 for k, v in d.items():
                     self.motion[k][int(fid)] = float(v)
         self.initialised = False
+        # px: the blobs are detected points with this position noise (track_detections);
+        # None: blobs from video, whose centroids are taken as exact
+        self.point_sigma: float | None = None
 
     # -- helpers
     @property
@@ -981,6 +986,7 @@ class ParticleTracker:
         n, P = self.n, self.n_part
         bx, by = np.asarray(blobs["x"]), np.asarray(blobs["y"])
         bmaj, bmin, bang = (np.asarray(blobs[c], float) for c in ("major", "minor", "angle"))
+        bang = np.nan_to_num(bang)  # a point detection has no axis
         single = count == 1
         if self.single:
             ref_a, ref_b = self.single["major"], self.single["minor"]
@@ -1181,9 +1187,22 @@ class ParticleTracker:
             use = ~np.isnan(split_c[:, 0])
             est[use] = (1 - SPLIT_BLEND) * est[use] + SPLIT_BLEND * split_c[use]
         major, minor = self.a.copy(), self.b.copy()
+        restart = isolated.copy()  # isolated fish restart from their observation
         if isolated.any():
             k = assigned[isolated]
             est[isolated] = bxy[k]
+            if self.point_sigma:
+                # a detected point is noisy: weigh the particles by the point likelihood
+                # and keep their posterior mean (restart only a fish its particles missed)
+                iso = np.flatnonzero(isolated)
+                d2 = ((self.pos[iso] - bxy[k][:, None, :]) ** 2).sum(-1)
+                near = d2.min(axis=1) <= (3.0 * self.point_sigma) ** 2
+                lw = -0.5 * d2[near] / self.point_sigma**2
+                wi = np.exp(lw - lw.max(axis=1, keepdims=True))
+                wi /= wi.sum(axis=1, keepdims=True)
+                w[iso[near]] = wi
+                est[iso[near]] = (wi[..., None] * self.pos[iso[near]]).sum(axis=1)
+                restart[iso[near]] = False
             axis[isolated] = np.asarray(blobs["angle"], float)[k]
             major[isolated] = np.asarray(blobs["major"], float)[k]
             minor[isolated] = np.asarray(blobs["minor"], float)[k]
@@ -1195,6 +1214,12 @@ class ParticleTracker:
         moving = np.hypot(motion[:, 0], motion[:, 1]) > HEAD_MIN_STEP_PX
         moving &= n_in_blob <= 1
         ref = np.where(moving, np.degrees(np.arctan2(motion[:, 1], motion[:, 0])), self.head)
+        # a detection without a shape (a point) has no axis: it is the motion's direction
+        # over the history (one noisy step's direction would be no better than a guess)
+        span = est - self.pos_hist[:, -1]
+        along = np.degrees(np.arctan2(span[:, 1], span[:, 0]))
+        steady = np.hypot(span[:, 0], span[:, 1]) > HEAD_MIN_STEP_PX * self.HIST
+        axis = np.where(np.isnan(axis), np.where(steady & moving, along, ref), axis)
         head = head_direction(axis, ref)
         has_shape = "skew" in blobs and "bend" in blobs
         if isolated.any() and has_shape:
@@ -1236,7 +1261,7 @@ class ParticleTracker:
         flip = np.abs(wrap180(head - axis)) > 90.0  # particles carry the head direction
         self.delta = np.where(flip[:, None], wrap180(self.delta + 180.0), self.delta)
         if isolated.any():
-            self.pos[isolated] = est[isolated, None, :]
+            self.pos[restart] = est[restart, None, :]
             self.delta[isolated] = head[isolated, None]
 
         # ---- history
@@ -1477,9 +1502,11 @@ def detection_observations(
     angle``, else a disc of diameter ``size_px``; an ``occluded`` detection, standing for
     several fish, has twice the area). A pixel covered by several detections belongs to the
     one it is nearest to (in the ellipses' own normalised distance), so close detections
-    stay separate blobs. A particle's weight, eq. (8), the fraction of its ellipse on the
-    detection's blob, is then a likelihood that falls off with the particle's distance to
-    the detected point: the point likelihood of the paper's weight for external detectors.
+    stay separate blobs. The blobs decide which fish a detection belongs to (the weight of
+    eq. (8), the fraction of a particle's ellipse on the blob); a fish alone on its
+    detection then weighs its particles by a Gaussian point likelihood
+    (``detection_sigma_px``, :class:`ParticleTracker` ``point_sigma``). A disc has no axis:
+    its ``angle`` is NaN and the fish's heading comes from its motion.
 
     Parameters
     ----------
@@ -1512,7 +1539,7 @@ def detection_observations(
             if has_shape and np.isfinite([r.major, r.minor, r.angle]).all():
                 a, b, ang = float(r.major), float(r.minor), float(r.angle)
             else:
-                a, b, ang = size_px, size_px, 0.0
+                a, b, ang = size_px, size_px, np.nan  # a disc: no axis
             if getattr(r, "occluded", 0):
                 a, b = a * np.sqrt(2.0), b * np.sqrt(2.0)
             half = 0.5 * max(a, b) + 1
@@ -1521,7 +1548,7 @@ def detection_observations(
             if x0 >= x1 or y0 >= y1:
                 continue
             yy, xx = np.mgrid[y0:y1, x0:x1]
-            th = np.radians(ang)
+            th = np.radians(np.nan_to_num(ang))
             u = (np.cos(th) * (xx - x) + np.sin(th) * (yy - y)) / max(0.5 * a, 0.5)
             v = (-np.sin(th) * (xx - x) + np.cos(th) * (yy - y)) / max(0.5 * b, 0.5)
             d = u * u + v * v
@@ -1560,7 +1587,10 @@ def track_detections(
     """Track ``n_fish`` fish through external detections (DeepLabCut, SLEAP, YOLO, ...).
 
     The same filter, joint assignment and stitching as for video, on the observations of
-    :func:`detection_observations` (a point likelihood); ``rng = default_rng(params["seed"])``.
+    :func:`detection_observations`; a fish alone on its detection is weighed by a Gaussian
+    point likelihood of std ``detection_sigma_px`` and estimated by the particles' posterior
+    mean (detections are noisy, blob centroids much less so); ``rng =
+    default_rng(params["seed"])``.
 
     Parameters
     ----------
@@ -1595,6 +1625,7 @@ def track_detections(
             )
     rng = np.random.default_rng(int(p["seed"]))
     tracker = ParticleTracker(n_fish, p, rng)
+    tracker.point_sigma = float(p["detection_sigma_px"])
     obs = detection_observations(det, shape, float(p["detection_size_px"]))
     return _run(tracker, obs, p, int(det["frame"].max()) + 1)
 

@@ -464,6 +464,26 @@ def test_track_detections_keeps_identities_through_a_crossing():
         track_detections(det.iloc[:0], 3, {})
 
 
+def test_track_detections_smooths_noisy_points_and_heads_along_the_motion():
+    # one fish on a diagonal line, 2 px/frame at 45 deg, points with 1.5 px noise
+    n = 120
+    truth = np.stack([40.0 + np.arange(n) * np.sqrt(2), 30.0 + np.arange(n) * np.sqrt(2)], 1)
+    pts = truth + np.random.default_rng(3).normal(0.0, 1.5, truth.shape)
+    det = pd.DataFrame({"frame": np.arange(n), "x": pts[:, 0], "y": pts[:, 1]})
+    df = track_detections(det, 1, {"detection_sigma_px": 1.5}, shape=(240, 240))
+    est = df.sort_values("frame")[["x", "y"]].to_numpy()
+    late = slice(10, None)  # after the motion model has a history
+    err_est = np.sqrt(((est[late] - truth[late]) ** 2).sum(-1).mean())
+    err_det = np.sqrt(((pts[late] - truth[late]) ** 2).sum(-1).mean())
+    # the posterior mean, not the point: measured 1.74 against 2.10 px RMS (snapping to
+    # the point gave 2.10, i.e. no smoothing)
+    assert err_est < 0.9 * err_det
+    # a disc has no axis: the heading is the motion's (45 deg), not the disc's 0 or 180;
+    # measured median error 7 deg
+    heading = df.sort_values("frame")["angle"].to_numpy()[late]
+    assert np.median(np.abs(heading - 45.0)) < 15.0
+
+
 def _circling_video(folder, n=200):
     """Three fish on one circle (never merging), written as PNGs; truth (n, 3, 2), px."""
     t = np.arange(n)[:, None] / 15.0 + 2 * np.pi * np.arange(3)[None] / 3
