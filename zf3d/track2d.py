@@ -113,6 +113,7 @@ SKEW_MIN = 0.1  # |blob skew| below this: the body shape does not tell head from
 BEND_MIN = 0.1  # |body bend| below this (rad): the fish is straight, no predicted turn
 MOTION_MODELS = ("hybrid", "uniform")  # "uniform": constant velocity (the paper's Fig. 5)
 BROAD_FRACTION = 0.1  # particles always drawn from the broad prior (recovers from bad predictions)
+REJOIN_BROAD_FRACTION = 0.5  # the same for a fish just out of a merge (its steps were estimated)
 SPLIT_ITERATIONS = 3  # ownership / centroid iterations when splitting a merged blob
 MAX_BACKWARD_FRAMES = 300  # frames before initialisation kept (as masks) for the backward pass
 SPLIT_BLEND = 0.5  # merged fish: estimate = blend of particle mean and its split-pixel centroid
@@ -361,9 +362,9 @@ def predict(
         std ``sigma_theta2``). Without it, only the motion model is used.
     broad_all : ndarray, shape (n,), bool, optional
         Fish whose history is too short: all their particles use the broad prior.
-    broad_fraction : float
+    broad_fraction : float or ndarray, shape (n, 1)
         Fraction of every fish's particles drawn from the broad prior anyway, a safety net
-        against a wrong motion prediction.
+        against a wrong motion prediction (pooled, or one value per fish).
 
     Returns
     -------
@@ -1023,6 +1024,7 @@ class ParticleTracker:
         self.hist_len = np.ones(n, dtype=np.int64)
         self.coast_count = np.zeros(n, dtype=np.int64)
         self.prev_n_in = np.ones(n, dtype=np.int64)
+        self.since_rejoin = np.full(n, self.HIST, dtype=np.int64)  # frames since a merge ended
         self.pos = np.repeat(est[:, None, :], P, axis=1)
         self.delta = np.repeat(self.head[:, None], P, axis=1)
         self.initialised = True
@@ -1081,6 +1083,10 @@ class ParticleTracker:
         )
         short = self.hist_len < self.HIST
         step_mean = np.where(short, 0.0, step_mean)
+        # just out of a merge, the history holds the merge's estimated steps: use them,
+        # with a wider safety net
+        recent = self.since_rejoin < self.HIST - 1
+        broad_fraction = np.where(recent, REJOIN_BROAD_FRACTION, BROAD_FRACTION)[:, None]
         turn_mean = np.where(self.hist_len < 2, 0.0, turn_mean)
         sv = self.motion["sigma_v_px"]
         broad = np.maximum(2.0 * sv, 0.5 * self.a) * (1.0 + self.coast_count)
@@ -1093,7 +1099,7 @@ class ParticleTracker:
             rng,
             broad,
             short,
-            BROAD_FRACTION,
+            broad_fraction,
         )
         # a fish is somewhere in the image: a coasting fish's particles (no blob holds them
         # back) would otherwise drift off it with their velocity
@@ -1269,10 +1275,14 @@ class ParticleTracker:
         self.ang_hist = np.stack([head, self.ang_hist[:, 0]], axis=1)
         self.head = head
         self.coast_count = np.where(coasting, self.coast_count + 1, 0)
-        # a fish coming out of a merge has estimated, not observed, steps: restart its model
-        rejoined = isolated & (self.prev_n_in != 1)
+        # A fish coming out of a merge keeps its history (the steps estimated in the merge
+        # predict better than none: synthetic 10 fish 1280 x 1024, 3 seeds, IDF1 0.826 ->
+        # 0.888; FastTrack, 9 seeds, 0.909 -> 0.943), with more broad particles for a while.
+        # A fish that coasted restarts its model.
+        rejoined = isolated & (self.prev_n_in != 1) & (self.hist_len >= 1)
+        self.since_rejoin = np.where(rejoined, 0, np.minimum(self.since_rejoin + 1, self.HIST))
         grown = np.minimum(self.hist_len + 1, self.HIST)  # capped: longer is no different
-        self.hist_len = np.where(coasting | rejoined, np.where(coasting, 0, 1), grown)
+        self.hist_len = np.where(coasting, 0, grown)
         self.prev_n_in = n_in_blob
         return {
             "x": est[:, 0],
