@@ -13,6 +13,7 @@ from zf3d.kernels import label_counts
 from zf3d.track2d import (
     DEFAULTS,
     OUTPUT_COLUMNS,
+    ParticleTracker,
     assign_blobs,
     blob_scores,
     blob_xy,
@@ -482,6 +483,32 @@ def test_track_detections_smooths_noisy_points_and_heads_along_the_motion():
     # measured median error 7 deg
     heading = df.sort_values("frame")["angle"].to_numpy()[late]
     assert np.median(np.abs(heading - 45.0)) < 15.0
+
+
+def test_a_fish_out_of_a_merge_keeps_its_motion_history():
+    # two fish swimming side by side to the right (2.5 px/frame), seen as one occluded
+    # detection (standing for both) for frames 20-31, then apart again
+    n = 60
+    rows = []
+    for f in range(n):
+        x = 30.0 + 2.5 * f
+        if 20 <= f < 32:
+            rows.append((f, x, 60.0, 1))
+        else:
+            rows += [(f, x, 52.0, 0), (f, x, 68.0, 0)]
+    det = pd.DataFrame(rows, columns=["frame", "x", "y", "occluded"])
+    p = params_with_defaults({"detection_size_px": 10.0})
+    tracker = ParticleTracker(2, p, np.random.default_rng(0))
+    tracker.point_sigma = float(p["detection_sigma_px"])
+    for f, (labels, blobs) in enumerate(detection_observations(det, (120, 260), 10.0)):
+        out = tracker.update(labels, blobs, f)
+        if f == 32:  # the first frame apart: the steps estimated in the merge are kept
+            assert (tracker.hist_len == ParticleTracker.HIST).all()
+            assert (tracker.since_rejoin == 0).all()
+    # and they predict the fish moving on: at the end both are on their own lane, moving
+    assert sorted(np.round(out["y"])) == [52.0, 68.0]
+    steps = np.linalg.norm(np.diff(tracker.pos_hist[:, ::-1], axis=1), axis=-1)
+    assert np.all(np.abs(steps - 2.5) < 1.0)
 
 
 def _circling_video(folder, n=200):
