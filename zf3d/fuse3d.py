@@ -13,7 +13,9 @@ keep separate particle-filter estimates). Identities live in 3D:
    identity hypotheses), with a bonus for the candidate that continues the track's 2D
    identity. Hypotheses that continue a 2D identity where the fish is alone in its blob
    (now and at the track's last frame) get ``isolated_continuity`` off their cost: 2D
-   identities only swap in merges. A track's candidates are then triangulated by
+   identities only swap in merges. Optionally (``merged_continuity``), where the fish is
+   merged in every view, so do those that continue the 2D identity of the view with the
+   smallest merge (two fish). A track's candidates are then triangulated by
    :func:`weighted_points`. A pairing that does not reproject consistently is rejected and
    the track coasts. An unlinked detection (external detections carry no 2D identity) may
    explain several tracks, as one detection standing for merged fish (``shared``); a
@@ -43,6 +45,7 @@ DEFAULTS = {
     "link_gate_px": 30.0,
     "continuity_bonus_px": 0.0,
     "isolated_continuity": 5.0,
+    "merged_continuity": 0.0,
     "relink": True,
     "reproj_gate_px": 12.0,
     "max_gap_frames": 15,
@@ -63,6 +66,7 @@ DEFAULTS = {
     },
 }
 _BIG = 1e6
+MERGED_CONTINUITY_FISH = 2  # merged_continuity: the smallest merge holds at most this many fish
 MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
 SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
 COV_ENTRIES = {
@@ -91,6 +95,8 @@ class _View:
         px, NaN where an id has no row in a frame.
     merged : ndarray, shape (n_frames, n_ids), bool
         The candidate shares its blob with another fish (``n_in_blob > 1``).
+    nib : ndarray, shape (n_frames, n_ids), int
+        ``n_in_blob`` (1 without that column).
     ids : ndarray, shape (n_ids,)
         The 2D ids, in column order.
     """
@@ -110,10 +116,12 @@ class _View:
             self.ids = np.full(int(c.max()) + 1 if len(c) else 0, -1)
         self.xy = np.full((len(frames), len(self.ids), 2), np.nan)
         self.merged = np.zeros((len(frames), len(self.ids)), bool)
+        self.nib = np.ones((len(frames), len(self.ids)), np.int64)
         r = rows["frame"].map(fpos).to_numpy()
         self.xy[r, c] = rows[["x", "y"]].to_numpy(float)
         if "n_in_blob" in rows.columns:
             self.merged[r, c] = rows["n_in_blob"].to_numpy() > 1
+            self.nib[r, c] = rows["n_in_blob"].to_numpy()
 
 
 def weighted_points(
@@ -428,19 +436,37 @@ def link3d(
                 np.isfinite(g2) & (g2 <= p["innovation_gate"]) & ((hyp_cand >= 0).sum(1) >= 2)[None]
             )
             cost = np.where(ok, g2, _BIG)
-            if p["isolated_continuity"] > 0 and fi > 0:
+            if fi > 0:
                 # A candidate alone in its blob now and at the track's last frame keeps its
                 # 2D identity reliably (2D swaps happen in merges): favour hypotheses that
-                # continue it, per view.
+                # continue it, per view. Where the fish is merged in every view, the view
+                # with the smallest merge (at most MERGED_CONTINUITY_FISH fish) is the one
+                # whose 2D tracker had the fewest fish to keep apart: optionally favour it.
+                nib_h = np.stack(
+                    [
+                        np.where(hc >= 0, vw.nib[fi, np.maximum(hc, 0)], _BIG)
+                        for hc, vw in zip(hyp_cand.T, views, strict=True)
+                    ],
+                    axis=1,
+                )
+                fewest = nib_h.min(axis=1)
                 for v, vw in enumerate(views):
                     if not vw.linked:
                         continue
                     hc = hyp_cand[:, v]
                     lc = last_cand[active, v]
+                    same = hc[None, :] == lc[:, None]
                     iso_now = (hc >= 0) & ~vw.merged[fi, np.maximum(hc, 0)]
                     iso_then = (lc >= 0) & ~vw.merged[fi - 1, np.maximum(lc, 0)]
-                    cont = (hc[None, :] == lc[:, None]) & iso_now[None, :] & iso_then[:, None]
+                    cont = same & iso_now[None, :] & iso_then[:, None]
                     cost = np.where(ok & cont, cost - p["isolated_continuity"], cost)
+                    small_now = (nib_h[:, v] == fewest) & (fewest > 1)
+                    small_now &= fewest <= MERGED_CONTINUITY_FISH
+                    small_then = (lc >= 0) & (
+                        vw.nib[fi - 1, np.maximum(lc, 0)] <= MERGED_CONTINUITY_FISH
+                    )
+                    cont = same & small_now[None, :] & small_then[:, None]
+                    cost = np.where(ok & cont, cost - p["merged_continuity"], cost)
             r, c = linear_sum_assignment(cost)
             keep = cost[r, c] < _BIG
             order = np.argsort(cost[r[keep], c[keep]])

@@ -220,3 +220,47 @@ def test_a_shadow_track_leaves_its_neighbour_for_the_untracked_fish(stereo_group
                              axis=-1).min(axis=1)  # fmt: skip
         found = late.loc[d_b < 3.0, "frame"].nunique() == late["frame"].nunique()
         assert found == ok, f"shadow_mm={shadow}"
+
+
+def test_merged_in_both_views_the_3d_ids_follow_the_smaller_merge(stereo_group):
+    # Two fish side by side (3 mm apart) through frames 40-79, crossing sides inside: the
+    # top view holds them in a blob of 2 and keeps their 2D ids; the front view holds them
+    # in a blob of 3 (a third fish) and swaps its ids from frame 60 on.
+    n = 120
+    t = np.arange(n)
+    off = np.where(t < 40, 40 - t, np.where(t < 80, 0, t - 80)) * 1.0 + 1.5
+    side = np.clip(1.0 - (t - 55) / 5.0, -1.0, 1.0)
+    P = np.stack(
+        [np.stack([-60 + 1.5 * t, off * s * side, 560.0 + 2 * s * side], 1) for s in (1, -1)]
+    )
+    gt = pd.DataFrame(
+        [
+            {"frame": f, "id": i, "x": P[i, f, 0], "y": P[i, f, 1], "z": P[i, f, 2]}
+            for i in range(2)
+            for f in range(n)
+        ]
+    )
+    merged = (t >= 40) & (t < 80)
+    tracks = {}
+    for v, blob, swap_from in (("top", 2, n), ("front", 3, 60)):
+        px = np.stack([stereo_group[v].project(P[i]) for i in range(2)])
+        tracks[v] = pd.DataFrame(
+            [
+                {
+                    "frame": f,
+                    "id": 1 - i if f >= swap_from else i,
+                    "x": px[i, f, 0],
+                    "y": px[i, f, 1],
+                    "n_in_blob": blob if merged[f] else 1,
+                }
+                for f in range(n)
+                for i in range(2)
+            ]
+        )
+    for mc in (0.0, 5.0):
+        res = fuse(stereo_group, tracks, 2, 30.0, {"merged_continuity": mc})
+        m = evaluate(res, gt, threshold=5.0)
+        assert m["num_switches"] == 0 and m["idf1"] > 0.99
+        # each 3D id keeps one top-view id (the smaller merge's) and takes the front's swap
+        assert (res.groupby("id")["id_top"].nunique() == 1).all()
+        assert (res.groupby("id")["id_front"].nunique() == 2).all()
