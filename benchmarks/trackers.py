@@ -15,14 +15,17 @@ On the synthetic sets, also external point detections (the true 2D positions wit
 noise, 5 % dropped): :func:`zf3d.track2d.track_detections` against Hungarian NN.
 
 Sets: synthetic top views (640 x 512, :func:`zf3d.synth.make_experiment`, mono, no boards)
-with 5 and 10 fish, and the real FastTrack set ``../shared/data/fasttrack`` (14 fish,
+with 5 and 10 fish, ``--videos`` videos each (synthetic seeds ``--seed`` onwards: one video
+is one shoal, and which tracker wins can change from one to the next), and the real
+FastTrack set ``../shared/data/fasttrack`` (14 fish,
 200 frames) when present. Metrics from :func:`zf3d.evaluate.evaluate`: MOTA, IDF1, ID
 switches (2D match threshold 8 px synthetic, 5 px FastTrack), and frames/s (detection
 included, background sampling included, one process, wall clock).
 
 Usage::
 
-    python benchmarks/trackers.py [--frames 600] [--seed 0] [--nn-gate 30] [--out FILE]
+    python benchmarks/trackers.py [--frames 600] [--seed 0] [--videos 2] [--nn-gate 30]
+                                  [--out FILE]
 """
 
 from __future__ import annotations
@@ -85,29 +88,36 @@ def _detection_runs(gt: pd.DataFrame, n: int, nn_gate: float, seed: int):
     ]
 
 
-def _score(name, runs, gt, threshold, frames, n_frames, seeds, scorings=(("", None),)):
-    """Score every tracker; the random ones once per tracker seed 0..seeds-1.
+def _score(name, videos, threshold, frames, n_frames, seeds, scorings=(("", None),)):
+    """Score every tracker on every video; the random ones once per tracker seed 0..seeds-1.
 
-    ``scorings``: (set-name suffix, ``n_objects`` of :func:`zf3d.evaluate.evaluate`) pairs;
-    each gives its own rows from the same runs.
+    ``videos``: (runs, truth) per video, the runs of each in the same tracker order; a
+    tracker's row pools all its runs (videos x seeds). ``scorings``: (set-name suffix,
+    ``n_objects`` of :func:`zf3d.evaluate.evaluate`) pairs; each gives its own rows from
+    the same runs.
     """
     from zf3d.evaluate import evaluate
 
     rows = []
-    for tracker, fn, random in runs:
+    for t, (tracker, _, random) in enumerate(videos[0][0]):
         ms = {suffix: [] for suffix, _ in scorings}
         fps, ids = [], []
-        for seed in range(seeds if random else 1):
-            t0 = time.perf_counter()
-            df = fn(seed)
-            dt = time.perf_counter() - t0
-            for suffix, n_obj in scorings:
-                ms[suffix].append(
-                    evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames, n_obj)
+        for v, (runs, gt) in enumerate(videos):
+            fn = runs[t][1]
+            for seed in range(seeds if random else 1):
+                t0 = time.perf_counter()
+                df = fn(seed)
+                dt = time.perf_counter() - t0
+                for suffix, n_obj in scorings:
+                    ms[suffix].append(
+                        evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames, n_obj)
+                    )
+                fps.append(n_frames / dt)
+                ids.append(int(df["id"].nunique()))
+                print(
+                    f"  {name} / {tracker} / video {v} / seed {seed}: done in {dt:.1f} s",
+                    file=sys.stderr,
                 )
-            fps.append(n_frames / dt)
-            ids.append(int(df["id"].nunique()))
-            print(f"  {name} / {tracker} / seed {seed}: done in {dt:.1f} s", file=sys.stderr)
         for suffix, _ in scorings:
             rows.append((name + suffix, tracker, ms[suffix], sum(fps) / len(fps), max(ids)))
     return rows
@@ -124,7 +134,10 @@ def _cell(ms, key, fmt):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=600, help="frames per synthetic video")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic videos")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the first synthetic video")
+    ap.add_argument(
+        "--videos", type=int, default=2, help="synthetic videos per fish count (seeds --seed..)"
+    )
     ap.add_argument(
         "--nn-gate", type=float, default=30.0, help="Hungarian NN linking gate, px (default 30)"
     )
@@ -146,30 +159,26 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         if not a.skip_synth:
             for n in (5, 10):
-                exp = make_experiment(
-                    Path(tmp) / f"s{n}",
-                    fish=n,
-                    frames=a.frames,
-                    mono=True,
-                    seed=a.seed,
-                    image_size=(640, 512),
-                    n_boards=0,
-                )
-                gt = pd.read_csv(exp / "gt" / "tracks2d" / "top.csv")
-                name = f"synthetic {n} fish, {a.frames} frames"
+                vids, pts = [], []
+                for k in range(a.videos):
+                    exp = make_experiment(
+                        Path(tmp) / f"s{n}_{k}",
+                        fish=n,
+                        frames=a.frames,
+                        mono=True,
+                        seed=a.seed + k,
+                        image_size=(640, 512),
+                        n_boards=0,
+                    )
+                    gt = pd.read_csv(exp / "gt" / "tracks2d" / "top.csv")
+                    vids.append((_runs(exp / "videos" / "top.mp4", n, a.nn_gate), gt))
+                    pts.append((_detection_runs(gt, n, a.nn_gate, a.seed + k), gt))
+                label = f", {a.videos} videos" if a.videos > 1 else ""
+                name = f"synthetic {n} fish, {a.frames} frames{label}"
+                rows += _score(name, vids, 8.0, "all", a.frames, a.tracker_seeds)
                 rows += _score(
-                    name,
-                    _runs(exp / "videos" / "top.mp4", n, a.nn_gate),
-                    gt,
-                    8.0,
-                    "all",
-                    a.frames,
-                    a.tracker_seeds,
-                )
-                rows += _score(
-                    f"synthetic {n} fish, point detections",
-                    _detection_runs(gt, n, a.nn_gate, a.seed),
-                    gt,
+                    f"synthetic {n} fish, point detections{label}",
+                    pts,
                     8.0,
                     "all",
                     a.frames,
@@ -196,8 +205,7 @@ def main() -> None:
         )
         rows += _score(
             f"FastTrack 14 fish, {n_img} frames",
-            _runs(ft / "images", 14, a.nn_gate),
-            gt,
+            [(_runs(ft / "images", 14, a.nn_gate), gt)],
             5.0,
             "gt",
             n_img,
@@ -207,9 +215,11 @@ def main() -> None:
     lines = [
         f"zf3d 2D trackers vs baselines, {time.strftime('%Y-%m-%d')}, "
         f"`python benchmarks/trackers.py --frames {a.frames} --seed {a.seed} "
-        f"--nn-gate {a.nn_gate:g} --tracker-seeds {a.tracker_seeds}`",
+        f"--videos {a.videos} --nn-gate {a.nn_gate:g} --tracker-seeds {a.tracker_seeds}`",
         "",
-        f"Random trackers: mean (min-max) over tracker seeds 0..{a.tracker_seeds - 1}.",
+        f"Random trackers: mean (min-max) over tracker seeds 0..{a.tracker_seeds - 1}"
+        f" (synthetic sets: and over their {a.videos} videos, seeds {a.seed}-"
+        f"{a.seed + a.videos - 1}).",
         "",
         "| set | tracker | MOTA | IDF1 | ID switches | FP | FN | ids | frames/s |",
         "|---|---|---|---|---|---|---|---|---|",
