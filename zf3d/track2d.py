@@ -928,6 +928,10 @@ class ParticleTracker:
         blob holds, its axes are a fish's length and width until the fish is seen alone.
         Without it, the area is the median over recent frames of the areas of fish alone in
         their blobs, and the axes those of the first frame's single blobs.
+    point_sigma : float, optional
+        px. The blobs are detected points (:func:`track_detections`) with this position
+        noise: a fish alone on its detection is weighed by a Gaussian point likelihood and
+        placed at its particles' posterior mean. None (video): blob centroids are exact.
 
     Notes
     -----
@@ -942,7 +946,12 @@ class ParticleTracker:
     HIST = 4  # positions kept (3 steps)
 
     def __init__(
-        self, n_fish: int, params: dict, rng: np.random.Generator, single: dict | None = None
+        self,
+        n_fish: int,
+        params: dict,
+        rng: np.random.Generator,
+        single: dict | None = None,
+        point_sigma: float | None = None,
     ) -> None:
         if int(n_fish) != n_fish or n_fish < 1:
             raise Zf3dError(f"n_fish = {n_fish!r}: must be a positive integer")
@@ -959,9 +968,7 @@ class ParticleTracker:
                 for k, v in d.items():
                     self.motion[k][int(fid)] = float(v)
         self.initialised = False
-        # px: the blobs are detected points with this position noise (track_detections);
-        # None: blobs from video, whose centroids are taken as exact
-        self.point_sigma: float | None = None
+        self.point_sigma = None if point_sigma is None else float(point_sigma)
 
     # -- helpers
     @property
@@ -1634,8 +1641,7 @@ def track_detections(
                 f"any camera image ({MAX_IMAGE_PX} px); give x, y in px of the view's image"
             )
     rng = np.random.default_rng(int(p["seed"]))
-    tracker = ParticleTracker(n_fish, p, rng)
-    tracker.point_sigma = float(p["detection_sigma_px"])
+    tracker = ParticleTracker(n_fish, p, rng, point_sigma=p["detection_sigma_px"])
     obs = detection_observations(det, shape, float(p["detection_size_px"]))
     return _run(tracker, obs, p, int(det["frame"].max()) + 1)
 

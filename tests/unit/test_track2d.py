@@ -498,8 +498,7 @@ def test_a_fish_out_of_a_merge_keeps_its_motion_history():
             rows += [(f, x, 52.0, 0), (f, x, 68.0, 0)]
     det = pd.DataFrame(rows, columns=["frame", "x", "y", "occluded"])
     p = params_with_defaults({"detection_size_px": 10.0})
-    tracker = ParticleTracker(2, p, np.random.default_rng(0))
-    tracker.point_sigma = float(p["detection_sigma_px"])
+    tracker = ParticleTracker(2, p, np.random.default_rng(0), point_sigma=1.0)
     for f, (labels, blobs) in enumerate(detection_observations(det, (120, 260), 10.0)):
         out = tracker.update(labels, blobs, f)
         if f == 32:  # the first frame apart: the steps estimated in the merge are kept
