@@ -80,6 +80,7 @@ properties:
           enabled: {type: boolean, default: true}
           max_gap_frames: {type: integer, minimum: 1, default: 300, description: "Longest merge across which tracklets may be relinked, frames."}
           pf_bonus: {type: number, minimum: 0, default: 1.0, description: "Cost reduction of the particle filter's own link, nats (its decision stands unless the motion disagrees by more)."}
+          max_group: {type: integer, minimum: 0, default: 3, description: "After a merge of more than this many fish the filter's identities stand (0: no limit). Synthetic 10 fish, 2 videos x 3 tracker seeds: IDF1 0.683 -> 0.765 with 3; 5 fish and FastTrack unchanged."}
   fuse3d:
     type: object
     default: {}

@@ -21,6 +21,12 @@ re-decides which tracklet continues which after every merge, with both motion di
    (:func:`scipy.sparse.csgraph.min_weight_full_bipartite_matching`, sparse because of the
    gates; the filter's own links are always feasible, so a full matching exists). Chains of
    linked tracklets are the new identities: exactly as many as the filter had.
+   After a merge of more than ``max_group`` fish the filter's own link is the only one
+   (:func:`gap_group`): in a shoal, fish swim side by side and turn together, so the
+   constant-velocity motion at the two ends of a long merge is a poor guide, while the
+   joint filter followed them through it (synthetic 10 fish, 640 x 512, 2 videos x 3
+   tracker seeds: of 105 links the stitch changed, 53 had been right and 29 wrong; 47 of
+   the 53 after merges of 4-9 fish).
 5. **Gap rows**: in frames where a fish is in a merged blob, the filter's rows of the merged
    fish are shared among the chains in a gap by a Hungarian assignment on the distance to
    each chain's cubic Hermite interpolation across its gap.
@@ -42,7 +48,7 @@ from zf3d.errors import Zf3dError
 
 log = logging.getLogger(__name__)
 
-DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 1.0}
+DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 1.0, "max_group": 3}
 
 VELOCITY_FRAMES = 4  # frames at a tracklet end used for its velocity
 SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
@@ -72,6 +78,9 @@ def params_with_defaults(params: dict | None) -> dict:
         raise Zf3dError(f"track2d.stitch.max_gap_frames = {p['max_gap_frames']!r}: must be >= 1")
     if float(p["pf_bonus"]) < 0:
         raise Zf3dError(f"track2d.stitch.pf_bonus = {p['pf_bonus']!r}: must be >= 0")
+    g = p["max_group"]
+    if isinstance(g, bool) or not isinstance(g, (int, np.integer)) or g < 0:
+        raise Zf3dError(f"track2d.stitch.max_group = {g!r}: must be an integer >= 0 (0: no limit)")
     return p
 
 
@@ -126,6 +135,36 @@ def _tracklet_table(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> pd.DataFram
     return tab
 
 
+def gap_group(df: pd.DataFrame, lab: np.ndarray) -> pd.Series:
+    """Largest blob a fish shared in the gap after each of its tracklets.
+
+    Parameters
+    ----------
+    df : DataFrame
+        ``frame, id, n_in_blob``; any row order.
+    lab : ndarray, shape (len(df),)
+        From :func:`tracklet_labels`.
+
+    Returns
+    -------
+    Series of int, indexed by tracklet
+        The largest ``n_in_blob`` of the id's rows between the tracklet's end and the id's
+        next tracklet (0: no such rows, e.g. after the id's last tracklet).
+    """
+    order = np.lexsort((df["frame"].to_numpy(), df["id"].to_numpy()))
+    lab_s = lab[order]
+    fid = df["id"].to_numpy()[order]
+    # the tracklet each row follows: the last label seen so far within the id
+    seen = pd.Series(np.where(lab_s >= 0, lab_s, np.nan)).groupby(fid).ffill().to_numpy()
+    gap = (lab_s < 0) & ~np.isnan(seen)
+    out = pd.Series(0, index=np.arange(lab.max(initial=-1) + 1), dtype=np.int64)
+    if gap.any():
+        nib = pd.Series(df["n_in_blob"].to_numpy()[order][gap])
+        g = nib.groupby(seen[gap].astype(np.int64)).max()
+        out.loc[g.index] = g.to_numpy()
+    return out
+
+
 def motion_statistics(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> dict:
     """Motion spread of the confident runs, for the link costs.
 
@@ -168,6 +207,7 @@ def link_costs(
     max_gap: int,
     pf_bonus: float,
     dims=DIMS,
+    locked: np.ndarray | None = None,
 ) -> coo_matrix:
     """Sparse costs of linking tracklet ends (rows) to tracklet starts (columns).
 
@@ -182,6 +222,9 @@ def link_costs(
         Largest gap ``t_s - t_e`` considered, frames.
     pf_bonus : float
         Cost reduction of the filter's own link (same id), nats.
+    locked : ndarray of bool, shape (len(ends),), optional
+        Ends whose own link (the same id's next tracklet) is kept: it is their only
+        candidate, and their own start is no other end's.
 
     Returns
     -------
@@ -224,6 +267,14 @@ def link_costs(
     dist = np.linalg.norm(ps - pe, axis=-1)
     feasible = (g >= 1) & (g <= max_gap) & (dist <= stats["max_step"] * 1.5 * g + GATE_MARGIN_PX)
     feasible |= same  # the filter's own link is always a candidate
+    if locked is not None and own_r:
+        own_r_a, own_c_a = np.asarray(own_r, np.int64), np.asarray(own_c, np.int64)
+        lock_r = np.asarray(locked, bool)[own_r_a]
+        end_locked = np.zeros(len(ends), bool)
+        end_locked[own_r_a[lock_r]] = True
+        start_locked = np.zeros(len(starts), bool)
+        start_locked[own_c_a[lock_r]] = True
+        feasible &= same | ~(end_locked[rows] | start_locked[cols])
     gg = np.maximum(g, 1.0)
     sa = stats["sigma_a"]
     # velocity uncertainty: a one-frame tracklet has no velocity, only the typical speed
@@ -304,7 +355,20 @@ def stitch(
     ends, starts = tab[~last_of_id], tab[~first_of_id]
     nxt = pd.Series(-1, index=tab.index)
     if len(ends):
-        cost = link_costs(ends, starts, stats, int(p["max_gap_frames"]), float(p["pf_bonus"]), dims)
+        # After a merge of more than max_group fish the filter's decision stands: in a
+        # shoal the motion before and after says less than the joint fit through it
+        locked = None
+        if p["max_group"] > 0:
+            locked = gap_group(df, lab).loc[ends.index].to_numpy() > p["max_group"]
+        cost = link_costs(
+            ends,
+            starts,
+            stats,
+            int(p["max_gap_frames"]),
+            float(p["pf_bonus"]),
+            dims,
+            locked,
+        )
         r, c = min_weight_full_bipartite_matching(cost.tocsr())
         nxt.loc[ends.index[r]] = starts.index[c]
         changed = int((ends["id"].to_numpy()[r] != starts["id"].to_numpy()[c]).sum())

@@ -67,12 +67,31 @@ def test_stitch_keeps_a_right_decision_and_can_be_disabled():
     assert (same["id"].to_numpy() == swapped.sort_values(["frame", "id"])["id"].to_numpy()).all()
 
 
+def test_after_a_merge_of_more_than_max_group_fish_the_filters_links_stand():
+    from zf3d.stitch import gap_group
+
+    df, truth = _crossing(swap=True)
+    df["n_in_blob"] = np.where(df["n_in_blob"] == 2, 4, 1)  # as if two more fish were in it
+    lab = tracklet_labels(df)
+    groups = gap_group(df, lab)
+    assert sorted(groups.tolist()) == [0, 0, 4, 4]  # the gap after each fish's first tracklet
+    kept = stitch(df)  # max_group 3: a blob of 4 is a shoal, the filter's swap stands
+    assert _id_at(kept, 5, truth[5, 0]) != _id_at(kept, 25, truth[25, 0])
+    for limit in (0, 4):  # no limit, or one the merge is within: the motion undoes the swap
+        out = stitch(df, {"max_group": limit})
+        for i in range(2):
+            assert _id_at(out, 5, truth[5, i]) == _id_at(out, 25, truth[25, i])
+
+
 def test_stitch_params():
     assert params_with_defaults(None)["enabled"] is True
     with pytest.raises(Zf3dError, match="max_gap_frames"):
         params_with_defaults({"max_gap_frames": 0})
     with pytest.raises(Zf3dError, match="unknown"):
         params_with_defaults({"gap": 3})
+    for bad in (-1, 2.5, True, "3"):
+        with pytest.raises(Zf3dError, match="max_group"):
+            params_with_defaults({"max_group": bad})
 
 
 def test_join_chunks_matches_ids_in_the_overlap():
