@@ -648,7 +648,10 @@ def relink(
     frames where the fish is alone in its blob in at least one view (its 2D identity there
     is reliable); tracklet ends are re-linked to tracklet starts by the forward and
     backward constant-velocity costs of :func:`zf3d.stitch.link_costs` in 3D (mm), and the
-    measurements inside the interactions follow their chains' interpolation.
+    measurements inside the interactions follow their chains' interpolation. After an
+    interaction in which the fish shared a blob with more than the stitch's ``max_group``
+    fish in every view (a shoal), the linker's identities stand (synthetic stereo, 10 fish,
+    tracker seeds 0-2: 3D switches 57 / 61 / 87 -> 46 / 50 / 83).
 
     Parameters
     ----------
@@ -685,20 +688,24 @@ def relink(
         alone &= _nearest_other(linked) >= near_mm
     else:
         alone = np.zeros(len(linked), bool)
+    # the smallest blob the fish is in over the views (2: not known), for the stitch's
+    # max_group: after a merge of many fish in every view the linker's identities stand
+    group = np.full(len(linked), np.inf)
     for v, t in tracks.items():
         col = f"id_{v}"
         if col not in linked or "n_in_blob" not in t or v in unlinked:
             continue
-        iso = t.loc[t["n_in_blob"] == 1, ["frame", "id"]].assign(_iso=True)
-        m = linked[["frame", col]].merge(
-            iso.rename(columns={"id": col}), on=["frame", col], how="left"
-        )
-        alone |= m["_iso"].fillna(False).to_numpy(bool)
+        nib = t[["frame", "id", "n_in_blob"]].rename(columns={"id": col, "n_in_blob": "_n"})
+        m = linked[["frame", col]].merge(nib, on=["frame", col], how="left")
+        n_v = m["_n"].to_numpy(float)
+        alone |= n_v == 1
+        group = np.fmin(group, np.where(n_v >= 1, n_v, np.inf))
     if not alone.any():
         return linked.drop(columns="_fill")
+    group = np.where(np.isfinite(group), np.maximum(group, 2), 2).astype(np.int64)
     # (the top view's body length as an appearance term was tried: 3D IDF1 over the demo's
     # three tracker seeds 0.854 -> 0.830, so the link costs are motion only)
-    df = linked.assign(n_in_blob=np.where(alone, 1, 2), coasting=False)
+    df = linked.assign(n_in_blob=np.where(alone, 1, group), coasting=False)
     df = df.assign(_row=np.arange(len(df)))
     out = stitch(df, None, dims=("x", "y", "z"), complete=False)  # logs the changed links
     out = out[~out["_fill"].to_numpy(bool)]

@@ -105,6 +105,21 @@ def test_relink_undoes_a_3d_swap_across_an_interaction():
     id_a_late = int(late.iloc[np.argmin(np.abs(late.x - a[35, 0]))]["id"])
     id_a_early = int(early.iloc[np.argmin(np.abs(early.x - a[5, 0]))]["id"])
     assert id_a_late == id_a_early  # the swap is undone
+    # merged with more fish than the stitch's max_group (3) in every view (a shoal): the
+    # linker's identities stand; a view where the blob holds two is a crossing again
+    shoal = {
+        v: t.assign(n_in_blob=np.where(t["n_in_blob"] == 2, n, 1))
+        for (v, t), n in zip(tracks.items(), (4, 5), strict=True)
+    }
+    kept = relink(linked, shoal)
+    by = ["frame", "id"]
+    pd.testing.assert_frame_equal(
+        kept.sort_values(by).reset_index(drop=True), linked.sort_values(by).reset_index(drop=True)
+    )
+    crossing = {**shoal, "front": tracks["front"]}
+    out = relink(linked, crossing)
+    late, early = out[out.frame == 35], out[out.frame == 5]
+    assert int(late.iloc[np.argmin(np.abs(late.x - a[35, 0]))]["id"]) == id_a_early
     # external detections (no 2D identity): without link3d's ``shared`` flags nothing
     # changes; with them, a fish is alone where it is 10 mm from the other, and the swap
     # is undone as well
