@@ -707,7 +707,8 @@ def relink(
     # three tracker seeds 0.854 -> 0.830, so the link costs are motion only)
     df = linked.assign(n_in_blob=np.where(alone, 1, group), coasting=False)
     df = df.assign(_row=np.arange(len(df)))
-    out = stitch(df, None, dims=("x", "y", "z"), complete=False)  # logs the changed links
+    # link3d's positions are Kalman-filtered: no position noise in their velocities
+    out = stitch(df, None, ("x", "y", "z"), complete=False, filtered=True)  # logs the changes
     out = out[~out["_fill"].to_numpy(bool)]
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())
     log.info("relink: %d of %d 3D rows changed identity", changed, int((~df["_fill"]).sum()))

@@ -83,6 +83,17 @@ def test_after_a_merge_of_more_than_max_group_fish_the_filters_links_stand():
             assert _id_at(out, 5, truth[5, i]) == _id_at(out, 25, truth[25, i])
 
 
+def test_a_velocity_from_one_step_is_trusted_less_than_one_from_three():
+    from zf3d.stitch import VELOCITY_FRAMES, velocity_sigma
+
+    sv = velocity_sigma(np.array([1, 2, 3, 4, 10]), 0.5, 6.0)
+    assert sv[0] == 6.0  # one frame: no velocity, the typical speed
+    assert sv[1] > sv[2] > sv[3] == sv[4] > 0.5  # steps 1, 2, 3 (VELOCITY_FRAMES - 1), 3
+    assert VELOCITY_FRAMES == 4
+    # one step between two positions with 1 px noise: sqrt(2) px/frame, plus the drift
+    assert sv[1] == pytest.approx(np.sqrt(0.5**2 + 2.0))
+
+
 def test_stitch_params():
     assert params_with_defaults(None)["enabled"] is True
     with pytest.raises(Zf3dError, match="max_gap_frames"):
