@@ -209,8 +209,10 @@ def velocity_sigma(
     ----------
     n : ndarray of int
         Frames in the tracklet.
-    sigma_a, speed, sigma_p : float
-        From :func:`motion_statistics` (``sigma_p``: position noise).
+    sigma_a, speed : float
+        From :func:`motion_statistics`.
+    sigma_p : float
+        Position noise of one frame's position, table units (0: filtered positions).
 
     Returns
     -------
