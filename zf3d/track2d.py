@@ -104,6 +104,8 @@ DETECT_AHEAD = 4  # frames whose blobs are found ahead of the filter (in a threa
 EXTRA_SLOT_PENALTY = 0.3  # score cost of each fish beyond a blob's area-estimated capacity
 PROXIMITY_BONUS = 0.05  # score for a blob near the fish's prediction (re-acquires lost fish)
 PROXIMITY_OFFSET = 0.01  # far blobs score slightly below 0
+CLAIM_BONUS = 1.0  # score of a blob being claimed by some fish (a blob is a fish)
+CLAIM_REACH = 2.0  # ... for the fish within this many proximity gates of it
 LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above an extra slot
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
@@ -530,6 +532,8 @@ def assign_blobs(
     capacity: np.ndarray,
     extra_penalty: float = EXTRA_SLOT_PENALTY,
     coast_score: float = 0.0,
+    claim_bonus: np.ndarray | None = None,
+    claim_slots: np.ndarray | None = None,
 ) -> np.ndarray:
     """Best joint fish-to-blob assignment (eq. 2) by the Hungarian algorithm.
 
@@ -543,6 +547,13 @@ def assign_blobs(
     capacity : ndarray, shape (K,), int >= 1
         Estimated fish per blob.
     extra_penalty, coast_score : float
+    claim_bonus : ndarray, shape (n, K), optional
+        Added to fish ``i``'s value of each of the first ``claim_slots[k]`` slots of blob
+        ``k``: the value of explaining a fish's worth of the blob's pixels. It is the
+        same for all fish near a blob, so it changes only whether a fish in a slot
+        beyond ``claim_slots`` of one blob moves to an unfilled claimed slot of another.
+    claim_slots : ndarray, shape (K,), int, optional
+        Fish the blob's area holds (default 1 per blob).
 
     Returns
     -------
@@ -562,6 +573,13 @@ def assign_blobs(
         slot_blob = np.concatenate(slot_blob)
         slot_pen = np.concatenate(slot_pen)
         value = scores[:, slot_blob] - slot_pen[None, :]
+        if claim_bonus is not None:
+            starts = np.flatnonzero(np.r_[True, slot_blob[1:] != slot_blob[:-1]])
+            rank = np.arange(slot_blob.size) - starts[slot_blob]  # slot number in its blob
+            n_claim = np.ones(k, np.int64) if claim_slots is None else np.asarray(claim_slots)
+            claimed = rank < n_claim[slot_blob]
+            bonus = np.asarray(claim_bonus, dtype=np.float64)[:, slot_blob]
+            value = value + np.where(claimed[None, :], bonus, 0.0)
     else:
         slot_blob = np.zeros(0, dtype=np.int64)
         value = np.zeros((n, 0))
@@ -1126,7 +1144,18 @@ class ParticleTracker:
             prox = PROXIMITY_BONUS * np.exp(-0.5 * d2 / gate[:, None] ** 2) - PROXIMITY_OFFSET
             # Coasting scores below a free slot of a far blob, so a lost fish takes the
             # slot that the known fish count leaves open rather than coasting forever.
-            assigned = assign_blobs(S + prox, self._capacity(barea), coast_score=LOST_COAST_SCORE)
+            # A blob's area says how many fish it holds: a fish's worth of pixels that no
+            # fish explains, near a blob that holds more fish than its area, is a fish
+            # that swam off unseen by its particles (the spare one's).
+            claim_slots = np.floor(barea / self.area_ref + 0.3).astype(np.int64)  # as by area
+            claim = CLAIM_BONUS * (d2 <= (CLAIM_REACH * gate[:, None]) ** 2)
+            assigned = assign_blobs(
+                S + prox,
+                self._capacity(barea),
+                coast_score=LOST_COAST_SCORE,
+                claim_bonus=claim,
+                claim_slots=claim_slots,
+            )
         counts = np.bincount(assigned[assigned >= 0], minlength=max(K, 1))
         n_in_blob = np.where(assigned >= 0, counts[np.maximum(assigned, 0)], 0)
 

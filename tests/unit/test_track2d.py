@@ -190,6 +190,29 @@ def test_assign_blobs_capacity_and_coasting():
     assert assign_blobs(np.zeros((3, 0)), np.zeros(0, int)).tolist() == [-1, -1, -1]
 
 
+def test_an_unclaimed_blob_takes_the_spare_fish_of_a_shared_one():
+    # Two fish whose particles both sit on blob 0 (one fish's area); blob 1, elsewhere,
+    # is touched by no particles. Without the claim bonus both stay on blob 0 (the
+    # second pays the 0.3 extra slot and still beats a far blob's ~0); with it the fish
+    # that fits blob 0 less well (or touches blob 1 at all) explains blob 1.
+    S = np.array([[0.9, 0.0], [0.7, 0.02], [0.0, 0.0]])
+    cap = np.array([1, 1])
+    assert assign_blobs(S[:2], cap).tolist() == [0, 0]
+    assert assign_blobs(S[:2], cap, claim_bonus=np.ones((2, 2))).tolist() == [0, 1]
+    # the bonus is the same for every claimed blob: fish that each have a blob keep it
+    S2 = np.array([[0.9, 0.1], [0.2, 0.6]])
+    claimed = assign_blobs(S2, cap, claim_bonus=np.ones((2, 2)))
+    assert claimed.tolist() == assign_blobs(S2, cap).tolist() == [0, 1]
+    # no bonus on blob 1 (too small, or out of reach of both fish): nothing moves
+    assert assign_blobs(S[:2], cap, claim_bonus=np.array([[1.0, 0.0]] * 2)).tolist() == [0, 0]
+    # blob 1 has two fish's area and one fish: the spare fish of blob 0 fills its second slot
+    S3 = np.array([[0.9, 0.0], [0.8, 0.0], [0.0, 0.9]])
+    cap3 = np.array([1, 2])
+    assert assign_blobs(S3, cap3).tolist() == [0, 0, 1]
+    got = assign_blobs(S3, cap3, claim_bonus=np.ones((3, 2)), claim_slots=np.array([1, 2]))
+    assert got.tolist() == [0, 1, 1]
+
+
 def test_split_blob_two_fish():
     xs = np.r_[np.arange(0, 20), np.arange(30, 50)].astype(float)
     ys = np.zeros_like(xs)
