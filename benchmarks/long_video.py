@@ -6,9 +6,11 @@ parameters), and prints a Markdown table: frames, decode-only and track2d frames
 their ratio (on a long video the background sample seeks, so track2d decodes each frame
 once; on a short one it decodes the video twice), peak resident memory,
 the long run's memory relative to the short one, and MOTA / IDF1 / ID switches against the
-synthetic truth (8 px). From the measured per-frame figures it then estimates the memory
-of one hour of two-view 60 fps video through the workflow, where each view's track2d is
-its own job.
+synthetic truth (8 px), and the long run minute by minute (each minute scored on its own,
+with the share of fish-frames in merged blobs: switches follow the shoal's merges, and a
+short benchmark video sees only its first minute). From the measured per-frame figures it
+then estimates the memory of one hour of two-view 60 fps video through the workflow, where
+each view's track2d is its own job.
 
 Usage::
 
@@ -79,6 +81,24 @@ def _track(video: Path, fish: int, out: Path) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def per_minute(tracks, gt, frames_per_minute: int) -> list[str]:
+    """Markdown rows: per minute of the run, MOTA / IDF1 / switches and merged fish-frames."""
+    from zf3d.evaluate import evaluate
+
+    rows = []
+    for k, t0 in enumerate(range(0, int(gt["frame"].max()) + 1, frames_per_minute)):
+        t1 = t0 + frames_per_minute
+        t = tracks[(tracks["frame"] >= t0) & (tracks["frame"] < t1)]
+        g = gt[(gt["frame"] >= t0) & (gt["frame"] < t1)]
+        ev = evaluate(t[["frame", "id", "x", "y"]], g, 8.0)
+        merged = float((t["n_in_blob"] > 1).mean()) if len(t) else float("nan")
+        rows.append(
+            f"| {k + 1} | {ev['mota']:.3f} | {ev['idf1']:.3f} | {ev['num_switches']} | "
+            f"{100 * merged:.0f} % |"
+        )
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the long video")
@@ -118,6 +138,8 @@ def main() -> None:
             gt = pd.read_csv(exp / "gt" / "tracks2d" / "top.csv")
             ev = evaluate(pd.read_csv(out)[["frame", "id", "x", "y"]], gt, 8.0)
             rows.append((n, t_synth, m, ev))
+            if n == n_long:
+                minutes = per_minute(pd.read_csv(out), gt, int(round(60 * a.fps)))
             print(f"  {n} frames: rendered in {t_synth:.0f} s, tracked: {m}", file=sys.stderr)
     (n0, _, m0, _), (n1, _, m1, _) = rows
     per_frame_mb = max(m1["peak_mb"] - m0["peak_mb"], 0.0) / max(n1 - n0, 1)
@@ -140,6 +162,12 @@ def main() -> None:
             f"{ev['num_switches']} | {m['ids']} |"
         )
     lines += [
+        "",
+        "The long run minute by minute (each minute scored on its own):",
+        "",
+        "| minute | MOTA | IDF1 | ID switches | fish-frames merged |",
+        "|---|---|---|---|---|",
+        *minutes,
         "",
         f"Memory growth: {per_frame_mb * 1024:.2f} kB per frame ({a.fish} fish). One hour of "
         f"60 fps video ({hour} frames) per view: about {est:.0f} MB for its track2d job; the "
