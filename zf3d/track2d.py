@@ -104,8 +104,9 @@ DETECT_AHEAD = 4  # frames whose blobs are found ahead of the filter (in a threa
 EXTRA_SLOT_PENALTY = 0.3  # score cost of each fish beyond a blob's area-estimated capacity
 PROXIMITY_BONUS = 0.05  # score for a blob near the fish's prediction (re-acquires lost fish)
 PROXIMITY_OFFSET = 0.01  # far blobs score slightly below 0
-CLAIM_BONUS = 1.0  # score of a blob being claimed by some fish (a blob is a fish)
+CLAIM_BONUS = 1.0  # score of a fish-sized blob being claimed by some fish (a blob is a fish)
 CLAIM_REACH = 2.0  # ... for the fish within this many proximity gates of it
+CLAIM_MIN_AREA = 0.5  # ... if it has at least this fraction of a single fish's area
 LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above an extra slot
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
@@ -1144,10 +1145,12 @@ class ParticleTracker:
             prox = PROXIMITY_BONUS * np.exp(-0.5 * d2 / gate[:, None] ** 2) - PROXIMITY_OFFSET
             # Coasting scores below a free slot of a far blob, so a lost fish takes the
             # slot that the known fish count leaves open rather than coasting forever.
-            # A blob's area says how many fish it holds: a fish's worth of pixels that no
-            # fish explains, near a blob that holds more fish than its area, is a fish
-            # that swam off unseen by its particles (the spare one's).
-            claim_slots = np.floor(barea / self.area_ref + 0.3).astype(np.int64)  # as by area
+            # A blob is a fish: a fish-sized blob no fish claims, near a blob that holds a
+            # spare fish, is that fish, swum off unseen by its particles. One claim per
+            # blob, not one per single fish's area: in a side view areas vary with
+            # distance and heading, and claims by area pulled fish into near, large blobs
+            # (demo front view, 3 tracker seeds: switches 16.3 -> 33.0; one claim: 10.7).
+            claim_slots = (barea >= CLAIM_MIN_AREA * self.area_ref).astype(np.int64)
             claim = CLAIM_BONUS * (d2 <= (CLAIM_REACH * gate[:, None]) ** 2)
             assigned = assign_blobs(
                 S + prox,
