@@ -534,7 +534,6 @@ def assign_blobs(
     extra_penalty: float = EXTRA_SLOT_PENALTY,
     coast_score: float = 0.0,
     claim_bonus: np.ndarray | None = None,
-    claim_slots: np.ndarray | None = None,
 ) -> np.ndarray:
     """Best joint fish-to-blob assignment (eq. 2) by the Hungarian algorithm.
 
@@ -549,12 +548,9 @@ def assign_blobs(
         Estimated fish per blob.
     extra_penalty, coast_score : float
     claim_bonus : ndarray, shape (n, K), optional
-        Added to fish ``i``'s value of each of the first ``claim_slots[k]`` slots of blob
-        ``k``: the value of explaining a fish's worth of the blob's pixels. It is the
-        same for all fish near a blob, so it changes only whether a fish in a slot
-        beyond ``claim_slots`` of one blob moves to an unfilled claimed slot of another.
-    claim_slots : ndarray, shape (K,), int, optional
-        Fish the blob's area holds (default 1 per blob).
+        Added to fish ``i``'s value of the first slot of blob ``k``: the value of the blob
+        being explained by some fish. Where it is the same for all fish near a blob, it
+        changes only whether a spare fish of a shared blob moves to an unclaimed one.
 
     Returns
     -------
@@ -575,12 +571,8 @@ def assign_blobs(
         slot_pen = np.concatenate(slot_pen)
         value = scores[:, slot_blob] - slot_pen[None, :]
         if claim_bonus is not None:
-            starts = np.flatnonzero(np.r_[True, slot_blob[1:] != slot_blob[:-1]])
-            rank = np.arange(slot_blob.size) - starts[slot_blob]  # slot number in its blob
-            n_claim = np.ones(k, np.int64) if claim_slots is None else np.asarray(claim_slots)
-            claimed = rank < n_claim[slot_blob]
-            bonus = np.asarray(claim_bonus, dtype=np.float64)[:, slot_blob]
-            value = value + np.where(claimed[None, :], bonus, 0.0)
+            first = np.flatnonzero(np.r_[True, slot_blob[1:] != slot_blob[:-1]])
+            value[:, first] += np.asarray(claim_bonus, dtype=np.float64)
     else:
         slot_blob = np.zeros(0, dtype=np.int64)
         value = np.zeros((n, 0))
@@ -1150,14 +1142,10 @@ class ParticleTracker:
             # blob, not one per single fish's area: in a side view areas vary with
             # distance and heading, and claims by area pulled fish into near, large blobs
             # (demo front view, 3 tracker seeds: switches 16.3 -> 33.0; one claim: 10.7).
-            claim_slots = (barea >= CLAIM_MIN_AREA * self.area_ref).astype(np.int64)
-            claim = CLAIM_BONUS * (d2 <= (CLAIM_REACH * gate[:, None]) ** 2)
+            sized = barea >= CLAIM_MIN_AREA * self.area_ref
+            claim = CLAIM_BONUS * (sized[None, :] & (d2 <= (CLAIM_REACH * gate[:, None]) ** 2))
             assigned = assign_blobs(
-                S + prox,
-                self._capacity(barea),
-                coast_score=LOST_COAST_SCORE,
-                claim_bonus=claim,
-                claim_slots=claim_slots,
+                S + prox, self._capacity(barea), coast_score=LOST_COAST_SCORE, claim_bonus=claim
             )
         counts = np.bincount(assigned[assigned >= 0], minlength=max(K, 1))
         n_in_blob = np.where(assigned >= 0, counts[np.maximum(assigned, 0)], 0)

@@ -205,12 +205,10 @@ def test_an_unclaimed_blob_takes_the_spare_fish_of_a_shared_one():
     assert claimed.tolist() == assign_blobs(S2, cap).tolist() == [0, 1]
     # no bonus on blob 1 (too small, or out of reach of both fish): nothing moves
     assert assign_blobs(S[:2], cap, claim_bonus=np.array([[1.0, 0.0]] * 2)).tolist() == [0, 0]
-    # blob 1 has two fish's area and one fish: the spare fish of blob 0 fills its second slot
+    # a claimed blob is not claimed twice: a third fish stays on the blob it fits
     S3 = np.array([[0.9, 0.0], [0.8, 0.0], [0.0, 0.9]])
-    cap3 = np.array([1, 2])
-    assert assign_blobs(S3, cap3).tolist() == [0, 0, 1]
-    got = assign_blobs(S3, cap3, claim_bonus=np.ones((3, 2)), claim_slots=np.array([1, 2]))
-    assert got.tolist() == [0, 1, 1]
+    got = assign_blobs(S3, np.array([1, 2]), claim_bonus=np.ones((3, 2)))
+    assert got.tolist() == [0, 0, 1]
 
 
 def test_split_blob_two_fish():
