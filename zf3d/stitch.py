@@ -55,6 +55,7 @@ SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
 GATE_MARGIN_PX = 10.0  # slack of the speed gate, px
 CONTINUITY_PX = 3.0  # gap rows: bonus (as a distance) for keeping the previous frame's row
 DIMS = ("x", "y")  # position columns (2D tracks; 3D tracks use x, y, z)
+LOST_NEAR = 1.0  # body lengths: an isolated fish this close to a coasting one is not confident
 AGREE_PX = 1e-3  # join_chunks: two chunks agree on a frame where every fish is this close
 
 
@@ -85,8 +86,25 @@ def params_with_defaults(params: dict | None) -> dict:
 
 
 def confident(df: pd.DataFrame) -> np.ndarray:
-    """Rows where the fish is alone in its blob (``n_in_blob == 1``, not coasting), shape (n,)."""
-    return (df["n_in_blob"].to_numpy() == 1) & ~df["coasting"].to_numpy(bool)
+    """Rows where the fish is alone in its blob and no lost fish is next to it, shape (n,).
+
+    ``n_in_blob == 1``, not coasting, and no coasting fish of the same frame within
+    ``LOST_NEAR`` body lengths (``major``, when the table has it): a fish the filter lost
+    next to a blob it gave to one fish is most likely hidden in that blob (FastTrack
+    frames 27-28: two fish end to end along the wall, one long blob, given to one of them
+    while the other coasted). Such rows would cut a merge into two and make a tracklet of
+    two fish.
+    """
+    conf = (df["n_in_blob"].to_numpy() == 1) & ~df["coasting"].to_numpy(bool)
+    lost = df["coasting"].to_numpy(bool)
+    if "major" not in df or not lost.any() or not conf.any():
+        return conf
+    iso = df.loc[conf, ["frame", "x", "y", "major"]].assign(_row=np.flatnonzero(conf))
+    near = iso.merge(df.loc[lost, ["frame", "x", "y"]], on="frame", suffixes=("", "_lost"))
+    d = np.hypot(near["x"] - near["x_lost"], near["y"] - near["y_lost"])
+    hidden = near.loc[(d <= LOST_NEAR * near["major"]).to_numpy(), "_row"].to_numpy()
+    conf[hidden] = False
+    return conf
 
 
 def tracklet_labels(df: pd.DataFrame) -> np.ndarray:
@@ -95,7 +113,8 @@ def tracklet_labels(df: pd.DataFrame) -> np.ndarray:
     Parameters
     ----------
     df : DataFrame
-        ``frame, id, n_in_blob, coasting``; any row order.
+        ``frame, id, n_in_blob, coasting`` (and ``x, y, major``, see :func:`confident`);
+        any row order.
 
     Returns
     -------

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from zf3d.errors import Zf3dError
-from zf3d.stitch import params_with_defaults, stitch, tracklet_labels
+from zf3d.stitch import confident, params_with_defaults, stitch, tracklet_labels
 
 MERGE = range(12, 19)  # frames in which the two fish share one blob
 
@@ -43,6 +43,27 @@ def test_tracklet_labels_split_at_merges():
     lab = tracklet_labels(df)
     assert (lab[df["n_in_blob"].to_numpy() == 2] == -1).all()
     assert len(np.unique(lab[lab >= 0])) == 4  # two fish, before and after the merge
+
+
+def test_a_lone_blob_next_to_a_lost_fish_is_not_confident():
+    # Frame 1: fish 0 has a blob to itself while fish 1 coasts half a body length away (most
+    # likely hidden in that blob); fish 2 is alone far from both. Frames 0 and 2: no one lost.
+    cols = ["frame", "id", "x", "y", "major", "n_in_blob", "coasting"]
+    rows = [(f, 0, 100.0 + f, 100.0, 30.0, 1, False) for f in range(3)]
+    rows += [(f, 1, 115.0 + f, 100.0, 30.0, 1, f == 1) for f in range(3)]
+    rows += [(f, 2, 400.0, 300.0, 30.0, 1, False) for f in range(3)]
+    df = pd.DataFrame(rows, columns=cols)
+    conf = confident(df)
+    expected = ~df["frame"].eq(1).to_numpy() | df["id"].eq(2).to_numpy()
+    np.testing.assert_array_equal(conf, expected)
+    # the lost fish's neighbour is cut out of its run: fish 0 has two tracklets
+    lab = tracklet_labels(df)
+    assert len(np.unique(lab[(df["id"] == 0).to_numpy()])) == 3  # -1, before, after
+    # a lost fish more than a body length away changes nothing
+    far = df.assign(x=np.where(df["id"] == 1, df["x"] + 40.0, df["x"]))
+    np.testing.assert_array_equal(confident(far), ~far["coasting"].to_numpy())
+    # without body lengths (e.g. 3D tables) the rule is n_in_blob == 1 and not coasting
+    np.testing.assert_array_equal(confident(df.drop(columns="major")), ~df["coasting"].to_numpy())
 
 
 def test_stitch_undoes_a_swap_at_separation():
