@@ -56,6 +56,7 @@ GATE_MARGIN_PX = 10.0  # slack of the speed gate, px
 CONTINUITY_PX = 3.0  # gap rows: bonus (as a distance) for keeping the previous frame's row
 DIMS = ("x", "y")  # position columns (2D tracks; 3D tracks use x, y, z)
 LOST_NEAR = 1.0  # body lengths: an isolated fish this close to a coasting one is not confident
+LOST_BLOCK_FRAMES = 2000  # confident(): frames per block of the isolated x lost pairs
 AGREE_PX = 1e-3  # join_chunks: two chunks agree on a frame where every fish is this close
 
 
@@ -100,10 +101,18 @@ def confident(df: pd.DataFrame) -> np.ndarray:
     if "major" not in df or not lost.any() or not conf.any():
         return conf
     iso = df.loc[conf, ["frame", "x", "y", "major"]].assign(_row=np.flatnonzero(conf))
-    near = iso.merge(df.loc[lost, ["frame", "x", "y"]], on="frame", suffixes=("", "_lost"))
-    d = np.hypot(near["x"] - near["x_lost"], near["y"] - near["y_lost"])
-    hidden = near.loc[(d <= LOST_NEAR * near["major"]).to_numpy(), "_row"].to_numpy()
-    conf[hidden] = False
+    gone = df.loc[lost, ["frame", "x", "y"]]
+    # pairs of a frame's isolated and lost fish, in blocks of frames (bounded memory on
+    # long recordings of many fish)
+    f_iso, f_gone = iso["frame"].to_numpy(), gone["frame"].to_numpy()
+    for lo in range(int(f_gone.min()), int(f_gone.max()) + 1, LOST_BLOCK_FRAMES):
+        a = iso[(f_iso >= lo) & (f_iso < lo + LOST_BLOCK_FRAMES)]
+        b = gone[(f_gone >= lo) & (f_gone < lo + LOST_BLOCK_FRAMES)]
+        if not len(a) or not len(b):
+            continue
+        near = a.merge(b, on="frame", suffixes=("", "_lost"))
+        d = np.hypot(near["x"] - near["x_lost"], near["y"] - near["y_lost"])
+        conf[near.loc[(d <= LOST_NEAR * near["major"]).to_numpy(), "_row"].to_numpy()] = False
     return conf
 
 

@@ -45,7 +45,7 @@ def test_tracklet_labels_split_at_merges():
     assert len(np.unique(lab[lab >= 0])) == 4  # two fish, before and after the merge
 
 
-def test_a_lone_blob_next_to_a_lost_fish_is_not_confident():
+def test_a_lone_blob_next_to_a_lost_fish_is_not_confident(monkeypatch):
     # Frame 1: fish 0 has a blob to itself while fish 1 coasts half a body length away (most
     # likely hidden in that blob); fish 2 is alone far from both. Frames 0 and 2: no one lost.
     cols = ["frame", "id", "x", "y", "major", "n_in_blob", "coasting"]
@@ -56,6 +56,8 @@ def test_a_lone_blob_next_to_a_lost_fish_is_not_confident():
     conf = confident(df)
     expected = ~df["frame"].eq(1).to_numpy() | df["id"].eq(2).to_numpy()
     np.testing.assert_array_equal(conf, expected)
+    monkeypatch.setattr("zf3d.stitch.LOST_BLOCK_FRAMES", 1)  # one block per frame: the same
+    np.testing.assert_array_equal(confident(df), expected)
     # the lost fish's neighbour is cut out of its run: fish 0 has two tracklets
     lab = tracklet_labels(df)
     assert len(np.unique(lab[(df["id"] == 0).to_numpy()])) == 3  # -1, before, after
