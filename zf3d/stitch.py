@@ -6,7 +6,8 @@ track into *tracklets*, the runs of frames where the fish is alone in its blob, 
 re-decides which tracklet continues which after every merge, with both motion directions:
 
 1. **Tracklets**: maximal runs of consecutive rows of one id with ``n_in_blob == 1`` and
-   ``coasting`` False.
+   ``coasting`` False, and no coasting fish within ``LOST_NEAR`` body lengths
+   (:func:`confident`).
 2. **Motion statistics** from the tracklets themselves: the per-axis robust spread of the
    second difference of position (``sigma_a``, px/frame^2) and the largest plausible step.
 3. **Link costs** between the end of tracklet A (frame ``t_e``, position ``p_e``, velocity
@@ -87,7 +88,7 @@ def params_with_defaults(params: dict | None) -> dict:
 
 
 def confident(df: pd.DataFrame) -> np.ndarray:
-    """Rows where the fish is alone in its blob and no lost fish is next to it, shape (n,).
+    """Rows where the fish is alone in its blob and no lost fish is next to it.
 
     ``n_in_blob == 1``, not coasting, and no coasting fish of the same frame within
     ``LOST_NEAR`` body lengths (``major``, when the table has it): a fish the filter lost
@@ -95,17 +96,32 @@ def confident(df: pd.DataFrame) -> np.ndarray:
     frames 27-28: two fish end to end along the wall, one long blob, given to one of them
     while the other coasted). Such rows would cut a merge into two and make a tracklet of
     two fish.
+
+    Parameters
+    ----------
+    df : DataFrame
+        ``n_in_blob, coasting``; with ``major`` also ``frame, x, y`` (px), any row order
+        and index.
+
+    Returns
+    -------
+    ndarray, shape (len(df),), bool
     """
     conf = (df["n_in_blob"].to_numpy() == 1) & ~df["coasting"].to_numpy(bool)
     lost = df["coasting"].to_numpy(bool)
+    if "major" in df:
+        lost = lost & np.isfinite(df["frame"].to_numpy(float))
     if "major" not in df or not lost.any() or not conf.any():
         return conf
     iso = df.loc[conf, ["frame", "x", "y", "major"]].assign(_row=np.flatnonzero(conf))
     gone = df.loc[lost, ["frame", "x", "y"]]
     # pairs of a frame's isolated and lost fish, in blocks of frames (bounded memory on
     # long recordings of many fish)
-    f_iso, f_gone = iso["frame"].to_numpy(), gone["frame"].to_numpy()
-    for lo in range(int(f_gone.min()), int(f_gone.max()) + 1, LOST_BLOCK_FRAMES):
+    f_iso, f_gone = iso["frame"].to_numpy(float), gone["frame"].to_numpy(float)
+    first = np.floor(f_gone.min())
+    for lo in first + LOST_BLOCK_FRAMES * np.arange(
+        (f_gone.max() - first) // LOST_BLOCK_FRAMES + 1
+    ):
         a = iso[(f_iso >= lo) & (f_iso < lo + LOST_BLOCK_FRAMES)]
         b = gone[(f_gone >= lo) & (f_gone < lo + LOST_BLOCK_FRAMES)]
         if not len(a) or not len(b):

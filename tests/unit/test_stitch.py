@@ -46,21 +46,28 @@ def test_tracklet_labels_split_at_merges():
 
 
 def test_a_lone_blob_next_to_a_lost_fish_is_not_confident(monkeypatch):
-    # Frame 1: fish 0 has a blob to itself while fish 1 coasts half a body length away (most
-    # likely hidden in that blob); fish 2 is alone far from both. Frames 0 and 2: no one lost.
+    # Frames 1-3: fish 0 has a blob to itself while fish 1 coasts half a body length away
+    # (most likely hidden in that blob); fish 2 is alone far from both. Frames 0 and 4: no
+    # one lost.
     cols = ["frame", "id", "x", "y", "major", "n_in_blob", "coasting"]
-    rows = [(f, 0, 100.0 + f, 100.0, 30.0, 1, False) for f in range(3)]
-    rows += [(f, 1, 115.0 + f, 100.0, 30.0, 1, f == 1) for f in range(3)]
-    rows += [(f, 2, 400.0, 300.0, 30.0, 1, False) for f in range(3)]
+    lost = (1, 2, 3)
+    rows = [(f, 0, 100.0 + f, 100.0, 30.0, 1, False) for f in range(5)]
+    rows += [(f, 1, 115.0 + f, 100.0, 30.0, 1, f in lost) for f in range(5)]
+    rows += [(f, 2, 400.0, 300.0, 30.0, 1, False) for f in range(5)]
     df = pd.DataFrame(rows, columns=cols)
-    conf = confident(df)
-    expected = ~df["frame"].eq(1).to_numpy() | df["id"].eq(2).to_numpy()
-    np.testing.assert_array_equal(conf, expected)
-    monkeypatch.setattr("zf3d.stitch.LOST_BLOCK_FRAMES", 1)  # one block per frame: the same
+    expected = ~df["frame"].isin(lost).to_numpy() | df["id"].eq(2).to_numpy()
     np.testing.assert_array_equal(confident(df), expected)
     # the lost fish's neighbour is cut out of its run: fish 0 has two tracklets
     lab = tracklet_labels(df)
     assert len(np.unique(lab[(df["id"] == 0).to_numpy()])) == 3  # -1, before, after
+    # blocks of frames that split the lost stretch, a shuffled index, frames that are
+    # negative and not whole: the same rows
+    monkeypatch.setattr("zf3d.stitch.LOST_BLOCK_FRAMES", 2)
+    np.testing.assert_array_equal(confident(df), expected)
+    perm = np.random.default_rng(0).permutation(len(df))
+    shuffled = df.iloc[perm].set_index(pd.Index(perm * 7 + 3))
+    np.testing.assert_array_equal(confident(shuffled), expected[perm])
+    np.testing.assert_array_equal(confident(df.assign(frame=df["frame"] - 2.5)), expected)
     # a lost fish more than a body length away changes nothing
     far = df.assign(x=np.where(df["id"] == 1, df["x"] + 40.0, df["x"]))
     np.testing.assert_array_equal(confident(far), ~far["coasting"].to_numpy())
