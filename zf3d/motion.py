@@ -33,6 +33,7 @@ import pandas as pd
 import yaml
 
 from zf3d.errors import Zf3dError
+from zf3d.stitch import confident
 from zf3d.track2d import BEND_MIN, predict_step_length, wrap180
 
 log = logging.getLogger(__name__)
@@ -59,8 +60,9 @@ def _as_bool(col: pd.Series) -> np.ndarray:
 def confident_segments(tracks: pd.DataFrame, min_len: int = 10) -> pd.DataFrame:
     """Runs of consecutive frames in which a fish is isolated and observed.
 
-    A row is confident when ``n_in_blob == 1`` and ``coasting`` is false; a segment is a
-    run of confident rows of one fish on consecutive frames. Merges, coasting and missing
+    A row is confident as in :func:`zf3d.stitch.confident` (``n_in_blob == 1``, not
+    coasting, no coasting fish within a body length); a segment is a run of confident
+    rows of one fish on consecutive frames. Merges, coasting and missing
     frames end a segment.
 
     Parameters
@@ -89,7 +91,8 @@ def confident_segments(tracks: pd.DataFrame, min_len: int = 10) -> pd.DataFrame:
             f"expected {', '.join(REQUIRED_COLUMNS)} (a zf3d track2d output)"
         )
     df = tracks.sort_values(["id", "frame"], kind="stable").reset_index(drop=True)
-    ok = (df["n_in_blob"].to_numpy() == 1) & ~_as_bool(df["coasting"])
+    df = df.assign(coasting=_as_bool(df["coasting"]))
+    ok = confident(df)  # the stitch's tracklet rows: alone in the blob, no lost fish near
     ok &= np.isfinite(df[["x", "y", "angle"]].to_numpy(float)).all(axis=1)
     df = df[ok].reset_index(drop=True)
     fid = df["id"].to_numpy()
