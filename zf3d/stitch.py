@@ -114,16 +114,17 @@ def confident(df: pd.DataFrame) -> np.ndarray:
     if "major" not in df or not lost.any() or not conf.any():
         return conf
     iso = df.loc[conf, ["frame", "x", "y", "major"]].assign(_row=np.flatnonzero(conf))
-    gone = df.loc[lost, ["frame", "x", "y"]]
+    iso = iso.sort_values("frame", kind="stable")
+    gone = df.loc[lost, ["frame", "x", "y"]].sort_values("frame", kind="stable")
     # pairs of a frame's isolated and lost fish, in blocks of frames (bounded memory on
     # long recordings of many fish)
     f_iso, f_gone = iso["frame"].to_numpy(float), gone["frame"].to_numpy(float)
-    first = np.floor(f_gone.min())
-    for lo in first + LOST_BLOCK_FRAMES * np.arange(
-        (f_gone.max() - first) // LOST_BLOCK_FRAMES + 1
-    ):
-        a = iso[(f_iso >= lo) & (f_iso < lo + LOST_BLOCK_FRAMES)]
-        b = gone[(f_gone >= lo) & (f_gone < lo + LOST_BLOCK_FRAMES)]
+    first = np.floor(f_gone[0])
+    edges = first + LOST_BLOCK_FRAMES * np.arange((f_gone[-1] - first) // LOST_BLOCK_FRAMES + 2)
+    cut_iso, cut_gone = np.searchsorted(f_iso, edges), np.searchsorted(f_gone, edges)
+    for j in range(len(edges) - 1):
+        a = iso.iloc[cut_iso[j] : cut_iso[j + 1]]
+        b = gone.iloc[cut_gone[j] : cut_gone[j + 1]]
         if not len(a) or not len(b):
             continue
         near = a.merge(b, on="frame", suffixes=("", "_lost"))
