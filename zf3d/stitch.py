@@ -58,6 +58,8 @@ CONTINUITY_PX = 3.0  # gap rows: bonus (as a distance) for keeping the previous 
 DIMS = ("x", "y")  # position columns (2D tracks; 3D tracks use x, y, z)
 LOST_NEAR = 1.0  # body lengths: an isolated fish this close to a coasting one is not confident
 LOST_BLOCK_FRAMES = 2000  # confident(): frames per block of the isolated x lost pairs
+FLICKER_ACC = 5.0  # undo_flickers: both fish's second differences above this many sigma_a
+FLICKER_GAIN = 2.0  # ... and exchanging their rows makes the squared sum this many times smaller
 AGREE_PX = 1e-3  # join_chunks: two chunks agree on a frame where every fish is this close
 
 
@@ -390,6 +392,74 @@ def _hermite(p0, v0, p1, v1, t0, t1, t):
     return h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
 
 
+def undo_flickers(df: pd.DataFrame, sigma_a: float, dims=DIMS) -> tuple[pd.DataFrame, int]:
+    """Give two fish back their rows of a frame in which the filter exchanged them.
+
+    A one-frame exchange shows as two fish of the same frame that both jump away and back:
+    both second differences of position exceed ``FLICKER_ACC`` ``sigma_a``, and exchanging
+    the two rows makes the sum of their squares at least ``FLICKER_GAIN`` times smaller
+    (FastTrack frame 123: as a merge of three fish broke up, two of them, 30 px apart,
+    traded blobs for one frame and traded back). Each row takes part in one exchange at
+    most, the largest gains first.
+
+    Parameters
+    ----------
+    df : DataFrame
+        ``frame, id`` and the ``dims`` columns (with ``n_in_blob, coasting``: one of the
+        two rows must be :func:`confident`); any row order.
+    sigma_a : float
+        Spread of the second difference of position of isolated fish, table units per
+        frame^2 (:func:`motion_statistics`).
+    dims : sequence of str
+        Position columns.
+
+    Returns
+    -------
+    DataFrame
+        ``df`` with the ``id`` of the exchanged rows given back.
+    int
+        Exchanges undone.
+    """
+    if len(df) < 3:
+        return df, 0
+    order = np.lexsort((df["frame"].to_numpy(), df["id"].to_numpy()))
+    pos = df[list(dims)].to_numpy(float)[order]
+    fid = df["id"].to_numpy()[order]
+    frm = df["frame"].to_numpy()[order]
+    inner = np.zeros(len(df), bool)  # the same fish in the frames before and after
+    inner[1:-1] = (fid[:-2] == fid[1:-1]) & (fid[2:] == fid[1:-1])
+    inner[1:-1] &= (frm[:-2] == frm[1:-1] - 1) & (frm[2:] == frm[1:-1] + 1)
+    acc = np.zeros(len(df))
+    acc[1:-1] = np.linalg.norm(pos[2:] - 2.0 * pos[1:-1] + pos[:-2], axis=1)
+    # inside a merge the filter's rows are rough and shared out later (gap rows): one of
+    # the two must be a fish alone in its blob
+    alone = confident(df)[order] if "n_in_blob" in df else np.ones(len(df), bool)
+    c = np.flatnonzero(inner & (acc > FLICKER_ACC * sigma_a))
+    if c.size < 2:
+        return df, 0
+    cand = pd.DataFrame({"frame": frm[c], "k": c})
+    pairs = cand.merge(cand, on="frame", suffixes=("_a", "_b"))
+    pairs = pairs[(pairs["k_a"] < pairs["k_b"])]
+    pairs = pairs[alone[pairs["k_a"].to_numpy()] | alone[pairs["k_b"].to_numpy()]]
+    i, j = pairs["k_a"].to_numpy(), pairs["k_b"].to_numpy()
+    kept = acc[i] ** 2 + acc[j] ** 2
+    swapped = np.sum((pos[i + 1] - 2.0 * pos[j] + pos[i - 1]) ** 2, axis=1) + np.sum(
+        (pos[j + 1] - 2.0 * pos[i] + pos[j - 1]) ** 2, axis=1
+    )
+    good = np.flatnonzero(FLICKER_GAIN * swapped < kept)
+    ids = df["id"].to_numpy().copy()
+    used = np.zeros(len(df), bool)
+    n = 0
+    for q in good[np.argsort(swapped[good] / kept[good], kind="stable")]:
+        a, b = i[q], j[q]
+        if used[a] or used[b]:
+            continue
+        used[a] = used[b] = True
+        ids[order[a]], ids[order[b]] = fid[b], fid[a]
+        n += 1
+    return (df.assign(id=ids), n) if n else (df, 0)
+
+
 def stitch(
     df: pd.DataFrame,
     params: dict | None = None,
@@ -433,6 +503,11 @@ def stitch(
     lab = tracklet_labels(df)
     if lab.max(initial=-1) < 0:
         return df
+    if not filtered:  # (filtered 3D positions do not jump for one frame)
+        df, n_flicker = undo_flickers(df, motion_statistics(df, lab, dims)["sigma_a"], dims)
+        if n_flicker:
+            log.info("stitch: %d one-frame exchanges of two fish undone", n_flicker)
+            lab = tracklet_labels(df)
     tab = _tracklet_table(df, lab, dims)
     stats = {**motion_statistics(df, lab, dims), "velocity_noise": 0.0 if filtered else SIGMA_P_PX}
     first_of_id = tab.groupby("id")["t0"].transform("min") == tab["t0"]

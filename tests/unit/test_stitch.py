@@ -5,7 +5,13 @@ import pandas as pd
 import pytest
 
 from zf3d.errors import Zf3dError
-from zf3d.stitch import confident, params_with_defaults, stitch, tracklet_labels
+from zf3d.stitch import (
+    confident,
+    params_with_defaults,
+    stitch,
+    tracklet_labels,
+    undo_flickers,
+)
 
 MERGE = range(12, 19)  # frames in which the two fish share one blob
 
@@ -73,6 +79,27 @@ def test_a_lone_blob_next_to_a_lost_fish_is_not_confident(monkeypatch):
     np.testing.assert_array_equal(confident(far), ~far["coasting"].to_numpy())
     # without body lengths (e.g. 3D tables) the rule is n_in_blob == 1 and not coasting
     np.testing.assert_array_equal(confident(df.drop(columns="major")), ~df["coasting"].to_numpy())
+
+
+def test_a_one_frame_exchange_of_two_fish_is_undone():
+    # Two fish swim side by side 30 px apart; in frame 10 the filter gives each the other's
+    # blob, and in frame 11 it gives them back.
+    cols = ["frame", "id", "x", "y", "major", "n_in_blob", "coasting"]
+    t = np.arange(21, dtype=float)
+    rows = [(f, i, 3.0 * f, 100.0 + 30.0 * i, 30.0, 1, False) for f in t for i in (0, 1)]
+    df = pd.DataFrame(rows, columns=cols)
+    flicked = df.assign(id=np.where(df["frame"] == 10, 1 - df["id"], df["id"]))
+    out, n = undo_flickers(flicked, sigma_a=0.5)
+    assert n == 1
+    pd.testing.assert_frame_equal(out, df)
+    # the stitch does it first: the tracks come out whole
+    st = stitch(flicked)
+    assert (st.groupby("id")["y"].nunique() == 1).all()
+    # one fish's abrupt move alone is no exchange, nor are the rough rows of a merge
+    turn = df.assign(y=np.where((df["id"] == 0) & (df["frame"] >= 10), 115.0, df["y"]))
+    assert undo_flickers(turn, sigma_a=0.5)[1] == 0
+    merged = flicked.assign(n_in_blob=np.where(flicked["frame"] == 10, 2, 1))
+    assert undo_flickers(merged, sigma_a=0.5)[1] == 0
 
 
 def test_stitch_undoes_a_swap_at_separation():
