@@ -503,13 +503,15 @@ def stitch(
     lab = tracklet_labels(df)
     if lab.max(initial=-1) < 0:
         return df
+    stats = motion_statistics(df, lab, dims)
     if not filtered:  # (filtered 3D positions do not jump for one frame)
-        df, n_flicker = undo_flickers(df, motion_statistics(df, lab, dims)["sigma_a"], dims)
+        df, n_flicker = undo_flickers(df, stats["sigma_a"], dims)
         if n_flicker:
             log.info("stitch: %d one-frame exchanges of two fish undone", n_flicker)
             lab = tracklet_labels(df)
+            stats = motion_statistics(df, lab, dims)
     tab = _tracklet_table(df, lab, dims)
-    stats = {**motion_statistics(df, lab, dims), "velocity_noise": 0.0 if filtered else SIGMA_P_PX}
+    stats["velocity_noise"] = 0.0 if filtered else SIGMA_P_PX
     first_of_id = tab.groupby("id")["t0"].transform("min") == tab["t0"]
     last_of_id = tab.groupby("id")["t1"].transform("max") == tab["t1"]
     ends, starts = tab[~last_of_id], tab[~first_of_id]
