@@ -431,15 +431,15 @@ def undo_flickers(df: pd.DataFrame, sigma_a: float, dims=DIMS) -> tuple[pd.DataF
     inner[1:-1] &= (frm[:-2] == frm[1:-1] - 1) & (frm[2:] == frm[1:-1] + 1)
     acc = np.zeros(len(df))
     acc[1:-1] = np.linalg.norm(pos[2:] - 2.0 * pos[1:-1] + pos[:-2], axis=1)
-    # inside a merge the filter's rows are rough and shared out later (gap rows): one of
-    # the two must be a fish alone in its blob
-    alone = confident(df)[order] if "n_in_blob" in df else np.ones(len(df), bool)
     c = np.flatnonzero(inner & (acc > FLICKER_ACC * sigma_a))
     if c.size < 2:
         return df, 0
+    # inside a merge the filter's rows are rough and shared out later (gap rows): one of
+    # the two must be a fish alone in its blob
+    alone = confident(df)[order] if "n_in_blob" in df else np.ones(len(df), bool)
     cand = pd.DataFrame({"frame": frm[c], "k": c})
     pairs = cand.merge(cand, on="frame", suffixes=("_a", "_b"))
-    pairs = pairs[(pairs["k_a"] < pairs["k_b"])]
+    pairs = pairs[pairs["k_a"] < pairs["k_b"]]
     pairs = pairs[alone[pairs["k_a"].to_numpy()] | alone[pairs["k_b"].to_numpy()]]
     i, j = pairs["k_a"].to_numpy(), pairs["k_b"].to_numpy()
     kept = acc[i] ** 2 + acc[j] ** 2
