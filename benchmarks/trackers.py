@@ -41,6 +41,9 @@ import pandas as pd
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
+# FastTrack: a reference row this close to where a fish the reference drops is expected is
+# the other fish of their crossing (half a body length, px)
+CROSSING_RADIUS_PX = 20.0
 
 
 def _runs(src_path: Path, n: int, nn_gate: float):
@@ -88,19 +91,20 @@ def _detection_runs(gt: pd.DataFrame, n: int, nn_gate: float, seed: int):
     ]
 
 
-def _score(name, videos, threshold, frames, n_frames, seeds, scorings=(("", None),)):
+def _score(name, videos, threshold, frames, n_frames, seeds, scorings=(("", None, None),)):
     """Score every tracker on every video; the random ones once per tracker seed 0..seeds-1.
 
     ``videos``: (runs, truth) per video, the runs of each in the same tracker order; a
     tracker's row pools all its runs (videos x seeds). ``scorings``: (set-name suffix,
-    ``n_objects`` of :func:`zf3d.evaluate.evaluate`) pairs; each gives its own rows from
+    ``n_objects`` of :func:`zf3d.evaluate.evaluate`, radius of
+    :func:`zf3d.evaluate.crossing_partners` or None) triples; each gives its own rows from
     the same runs.
     """
-    from zf3d.evaluate import evaluate
+    from zf3d.evaluate import crossing_partners, evaluate
 
     rows = []
     for t, (tracker, _, random) in enumerate(videos[0][0]):
-        ms = {suffix: [] for suffix, _ in scorings}
+        ms = {suffix: [] for suffix, _, _ in scorings}
         fps, ids = [], []
         for v, (runs, gt) in enumerate(videos):
             fn = runs[t][1]
@@ -108,9 +112,10 @@ def _score(name, videos, threshold, frames, n_frames, seeds, scorings=(("", None
                 t0 = time.perf_counter()
                 df = fn(seed)
                 dt = time.perf_counter() - t0
-                for suffix, n_obj in scorings:
+                for suffix, n_obj, radius in scorings:
+                    truth = gt if radius is None else gt[~crossing_partners(gt, radius)]
                     ms[suffix].append(
-                        evaluate(df[["frame", "id", "x", "y"]], gt, threshold, frames, n_obj)
+                        evaluate(df[["frame", "id", "x", "y"]], truth, threshold, frames, n_obj)
                     )
                 fps.append(n_frames / dt)
                 ids.append(int(df["id"].nunique()))
@@ -118,7 +123,7 @@ def _score(name, videos, threshold, frames, n_frames, seeds, scorings=(("", None
                     f"  {name} / {tracker} / video {v} / seed {seed}: done in {dt:.1f} s",
                     file=sys.stderr,
                 )
-        for suffix, _ in scorings:
+        for suffix, _, _ in scorings:
             rows.append((name + suffix, tracker, ms[suffix], sum(fps) / len(fps), max(ids)))
     return rows
 
@@ -186,6 +191,8 @@ def main() -> None:
                 )
     ft = DATA / "fasttrack"
     if (ft / "tracking.txt").is_file():
+        from zf3d.evaluate import crossing_partners
+
         ref = pd.read_csv(ft / "tracking.txt", sep="\t")
         gt = ref.rename(columns={"xBody": "x", "yBody": "y", "imageNumber": "frame"})[
             ["frame", "id", "x", "y"]
@@ -201,7 +208,11 @@ def main() -> None:
             "regions): up to 14 - k tracker points with no reference point within 5 px are "
             "not scored; **strict**: they count as false positives (MOTA) and unmatched "
             f"predictions (IDF1), which caps a perfect tracker's IDF1 at "
-            f"{2 * len(gt) / (len(gt) + 14 * n_img):.3f}."
+            f"{2 * len(gt) / (len(gt) + 14 * n_img):.3f}. **Crossing partners left out**: "
+            "as gaps ignored, without the reference rows of the other fish of a crossing "
+            "(kept at the merged blob's centre, at about twice its body area; "
+            f"`zf3d.evaluate.crossing_partners`, {CROSSING_RADIUS_PX:g} px, half a body "
+            f"length): {int(crossing_partners(gt, CROSSING_RADIUS_PX).sum())} rows."
         )
         rows += _score(
             f"FastTrack 14 fish, {n_img} frames",
@@ -210,7 +221,11 @@ def main() -> None:
             "gt",
             n_img,
             a.tracker_seeds,
-            scorings=((", gaps ignored", 14), (", strict", None)),
+            scorings=(
+                (", gaps ignored", 14, None),
+                (", crossing partners left out", 14, CROSSING_RADIUS_PX),
+                (", strict", None, None),
+            ),
         )
     lines = [
         f"zf3d 2D trackers vs baselines, {time.strftime('%Y-%m-%d')}, "

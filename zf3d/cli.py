@@ -497,13 +497,22 @@ def _write_json(obj: dict, path: Path) -> None:
 
 
 def cmd_evaluate(a) -> None:
-    from zf3d.evaluate import evaluate, format_table
+    from zf3d.evaluate import crossing_partners, evaluate, format_table
     from zf3d.io.tables import read_table
 
     res = read_table(a.result, ["frame", "id", "x", "y"])
     gt = read_table(a.gt, ["frame", "id", "x", "y"])
     if a.n_objects is not None and a.n_objects < 1:
         raise Zf3dError(f"--n-objects {a.n_objects}: must be a positive number of objects")
+    if a.crossing_radius is not None and not a.crossing_radius > 0:
+        raise Zf3dError(
+            f"--crossing-radius {a.crossing_radius}: must be a positive distance (px in 2D, "
+            "mm in 3D), e.g. half a body length"
+        )
+    if a.crossing_radius is not None:
+        partners = crossing_partners(gt, a.crossing_radius)
+        log.info("%s: %d crossing-partner rows left out", a.gt, int(partners.sum()))
+        gt = gt[~partners]
     metrics = evaluate(res, gt, a.threshold, frames=a.frames, n_objects=a.n_objects)
     print(format_table(metrics))
     if a.json:
@@ -871,6 +880,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="known number of objects: in frames where GT has fewer, as many unmatched "
         "predictions are not scored (objects the truth leaves out, e.g. during crossings)",
+    )
+    p.add_argument(
+        "--crossing-radius",
+        type=float,
+        help="also leave out GT rows within this distance of where a fish GT drops is "
+        "expected (the other fish of a crossing, kept at the merged blob's centre); "
+        "use with --n-objects",
     )
 
     p = stage(

@@ -79,6 +79,62 @@ def gap_predictions(
     return out
 
 
+def crossing_partners(gt: pd.DataFrame, radius: float) -> np.ndarray:
+    """Truth rows that stand for a crossing the truth leaves out.
+
+    A reference that drops a fish while it crosses another (the id has no row there)
+    often keeps the other fish of the crossing, at the centre of their merged blob (the
+    FastTrack reference: such rows have about twice the fish's body area). That row is
+    not a body position. A row is a crossing partner when, in its frame, an id without a
+    row there (but with rows before and after) is expected within ``radius`` of it, by
+    linear interpolation between that id's rows around the gap, and it is the row
+    nearest to that expected position.
+
+    Parameters
+    ----------
+    gt : DataFrame
+        ``frame, id`` and positions ``x, y`` (px) or ``x, y, z`` (mm).
+    radius : float
+        Largest distance from the missing fish's expected position, in the table's units.
+
+    Returns
+    -------
+    ndarray, shape (len(gt),), bool
+        True for the crossing partners (scored like the fish the truth leaves out, e.g.
+        ``evaluate(result, gt[~crossing_partners(gt, r)], ..., frames="gt", n_objects=n)``).
+    """
+    if not radius > 0:
+        raise Zf3dError(f"crossing radius {radius}: must be a positive distance")
+    cols = position_columns(gt, gt)
+    out = np.zeros(len(gt), dtype=bool)
+    ok = gt[cols].notna().all(axis=1).to_numpy()
+    if not ok.any():
+        return out
+    frame = gt["frame"].to_numpy()[ok].astype(np.int64)
+    ids, col = np.unique(gt["id"].to_numpy()[ok], return_inverse=True)
+    f0 = frame.min()
+    xy = np.full((frame.max() - f0 + 1, len(ids), len(cols)), np.nan)
+    xy[frame - f0, col] = gt[cols].to_numpy(float)[ok]
+    row = np.full(xy.shape[:2], -1)
+    row[frame - f0, col] = np.flatnonzero(ok)
+    # expected positions inside each id's gaps (not before its first or after its last row)
+    expected = np.stack(
+        [
+            pd.DataFrame(xy[..., a]).interpolate(limit_area="inside").to_numpy()
+            for a in range(len(cols))
+        ],
+        axis=-1,
+    )
+    missing = np.isnan(xy[..., 0]) & ~np.isnan(expected[..., 0])
+    for fi in np.flatnonzero(missing.any(axis=1) & (row >= 0).any(axis=1)):
+        present = np.flatnonzero(row[fi] >= 0)
+        d = np.linalg.norm(expected[fi, missing[fi]][:, None] - xy[fi, present][None], axis=-1)
+        near = d.argmin(axis=1)
+        hit = d[np.arange(len(near)), near] <= radius
+        out[row[fi, present[near[hit]]]] = True
+    return out
+
+
 def accumulate(
     result: pd.DataFrame,
     gt: pd.DataFrame,

@@ -2,6 +2,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from zf3d.errors import Zf3dError
 from zf3d.evaluate import evaluate, format_table
 
 
@@ -90,3 +91,40 @@ def test_predictions_in_reference_gaps_can_be_left_out():
     assert skip.tolist() == [False, False, True]
     # a wrong position near a truth point is still an error when nothing is missing
     assert not gap_predictions(np.array([[9.0, 0]]), np.array([[0.0, 0]]), 5.0, 0).any()
+
+
+def test_crossing_partners_are_the_rows_next_to_a_fish_the_truth_leaves_out():
+    from zf3d.evaluate import crossing_partners
+
+    # fish 1 and 2 swim towards each other along y = 0 and cross in frames 3-5, where the
+    # truth drops fish 2 and keeps fish 1 at the centre of their blob; fish 0 is far away
+    # and fish 3 appears only at frame 4 (no rows before: nothing to interpolate)
+    f = np.arange(9.0)
+    rows = [(k, 0, 500.0, 500.0) for k in f]
+    rows += [(k, 1, 10.0 * k, 0.0) for k in f if not 3 <= k <= 5]
+    rows += [(k, 1, 40.0, 0.0) for k in (3.0, 4.0, 5.0)]  # the merged blob's centre
+    rows += [(k, 2, 80.0 - 10.0 * k, 0.0) for k in f if not 3 <= k <= 5]
+    rows += [(k, 3, 40.0, 5.0) for k in f if k >= 4]
+    gt = pd.DataFrame(rows, columns=["frame", "id", "x", "y"]).sample(frac=1.0, random_state=1)
+    mark = crossing_partners(gt, 15.0)
+    assert sorted(gt[mark][["frame", "id"]].itertuples(index=False)) == [(3, 1), (4, 1), (5, 1)]
+    # fish 2 is expected at x = 50, 40, 30 in frames 3-5: 10, 0 and 10 px off the row
+    assert gt[crossing_partners(gt, 5.0)][["frame", "id"]].values.tolist() == [[4, 1]]
+    with pytest.raises(Zf3dError, match="positive"):
+        crossing_partners(gt, 0.0)
+
+    # a tracker that keeps both fish: its fish 2 passes nearer the blob centre (40, 0) than
+    # its fish 1 does in frame 4, so the full truth counts two switches there
+    res = gt[~gt["id"].isin([3])].drop_duplicates(["frame", "id"]).copy()
+    res = res[~((res["id"] == 1) & res["frame"].between(3, 5))]
+    extra = [(k, 1, 10.0 * k, 0.0) for k in (3.0, 4.0, 5.0)] + [
+        (k, 2, 80.0 - 10.0 * k, 0.0) for k in (3.0, 4.0, 5.0)
+    ]
+    res = pd.concat([res, pd.DataFrame(extra, columns=["frame", "id", "x", "y"])])
+    res.loc[(res["id"] == 2) & (res["frame"] == 4), "x"] = 41.0
+    res.loc[(res["id"] == 1) & (res["frame"] == 4), "x"] = 37.0
+    res = pd.concat([res, gt[gt["id"] == 3]])
+    full = evaluate(res, gt, 5.0, "gt", 4)
+    bodies = evaluate(res, gt[~crossing_partners(gt, 15.0)], 5.0, "gt", 4)
+    assert full["num_switches"] == 2
+    assert bodies["num_switches"] == 0 and bodies["idf1"] == 1.0
