@@ -93,6 +93,7 @@ properties:
       relink: {type: boolean, default: true, description: "Offline, re-decide 3D identities across interactions with the motion before and after (zf3d.fuse3d.relink). Demo, 3 tracker seeds: 3D IDF1 0.828 -> 0.854."}
       continuity_bonus_px: {type: number, minimum: 0, default: 0.0, description: "Cost reduction for the candidate that continues a track's 2D identity, px (0: measured better on the demo over three tracker seeds, README)."}
       reproj_gate_px: {type: number, exclusiveMinimum: 0, default: 12.0, description: "Largest reprojection error of a pairing that starts a track, px."}
+      pairing_gate: {type: number, minimum: 0, default: 3.0, description: "A 3D hypothesis whose candidates are all alone in their blobs is rejected when a view reprojects beyond this many times the recording's typical pairing residual (zf3d.fuse3d.pairing_sigma, at least sigma_isolated_px): the views see two fish (a ghost pairing). 0: off. Linked 2D tracks only. Synthetic stereo, 6 x 5 fish + 4 x 10 fish: 3D MOTA 0.924 -> 0.967 and 0.857 -> 0.882, IDF1 0.779 -> 0.833 and 0.688 -> 0.698 (docs/benchmarks.md)."}
       innovation_gate: {type: number, exclusiveMinimum: 0, default: 25.0, description: Largest squared Mahalanobis distance between a measurement and the track's prediction.}
       single_view: {type: boolean, default: false, description: "Let one view alone update a track when the views disagree (ray measurement)."}
       max_speed_mm_s: {type: number, exclusiveMinimum: 0, default: 200.0, description: "Velocity prior of a new track, mm/s."}

@@ -17,7 +17,10 @@ keep separate particle-filter estimates). Identities live in 3D:
    merged in every view, so do those that continue the 2D identity of the view with the
    smallest merge (two fish). A track's candidates are then triangulated by
    :func:`weighted_points`. A pairing that does not reproject consistently is rejected and
-   the track coasts. An unlinked detection (external detections carry no 2D identity) may
+   the track coasts: where every candidate of a pairing is alone in its blob, a
+   reprojection error beyond ``pairing_gate`` times the recording's typical one
+   (:func:`pairing_sigma`) means the views see two different fish (a ghost pairing). An
+   unlinked detection (external detections carry no 2D identity) may
    explain several tracks, as one detection standing for merged fish (``shared``); a
    track left next to another without a measurement of its own is a *shadow* and
    re-starts on a pairing no track explains (``shadow_mm``).
@@ -48,6 +51,7 @@ DEFAULTS = {
     "merged_continuity": 0.0,
     "relink": True,
     "reproj_gate_px": 12.0,
+    "pairing_gate": 3.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
     "single_view": False,
@@ -313,6 +317,57 @@ def _assign_shared(cost: np.ndarray, capacity: int, p: dict) -> np.ndarray:
     return out
 
 
+def pairing_sigma(
+    group: CameraGroup, views: list[_View], params: dict, max_frames: int = 300
+) -> float:
+    """Typical reprojection error of the cross-view pairings of fish alone in their blobs.
+
+    Over up to ``max_frames`` evenly spaced frames, the candidates that are alone in their
+    blob in every view are paired by ray distance (:func:`associate`, ``gate_mm``) and
+    triangulated (:func:`weighted_points`). With two views the residual of a triangulated
+    point has one degree of freedom (across the epipolar lines), so each view's
+    reprojection error is half-normal: its median divided by 0.674 is the residual's std.
+    (1 / sqrt(2) times the 2D noise std of each view, e.g. 2.1 px for 3 px of noise; with
+    more views the errors spread in 2D and this overestimates, i.e. gates loosely.) It
+    holds what a calibration and the blob centres make of one fish seen from two sides.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    views : list of _View
+        The views' candidates (linked 2D tracks with ``n_in_blob``), in camera order.
+    params : dict
+        ``gate_mm``, ``sigma_isolated_px`` (the floor), ``sigma_merged_px``.
+    max_frames : int
+
+    Returns
+    -------
+    float
+        px, at least ``sigma_isolated_px`` (which it is with fewer than 20 errors to go by).
+    """
+    floor_px = float(params["sigma_isolated_px"])
+    n_frames = views[0].xy.shape[0] if views else 0
+    errs = []
+    for fi in range(0, n_frames, max(1, n_frames // max_frames)):
+        xy = []
+        for vw in views:
+            alone = np.isfinite(vw.xy[fi]).all(axis=1) & ~vw.merged[fi]
+            xy.append(vw.xy[fi][alone])
+        if any(len(c) == 0 for c in xy):
+            continue
+        pairs = associate(group, xy, params["gate_mm"])
+        pairs = pairs[(pairs >= 0).all(axis=1)]
+        if len(pairs):
+            pix = np.stack([c[pairs[:, v]] for v, c in enumerate(xy)])
+            _, _, rep = weighted_points(group, pix, np.zeros(pix.shape[:2], bool), params)
+            errs.append(rep.ravel())
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    e = e[np.isfinite(e)]
+    if e.size < 20:
+        return floor_px
+    return max(floor_px, float(np.median(e)) / 0.674)
+
+
 def link3d(
     group: CameraGroup,
     tracks: dict[str, pd.DataFrame],
@@ -378,6 +433,15 @@ def link3d(
         if at is None:
             stored[k] = len(rows["frame"]) - 1
 
+    all_linked = all(vw.linked for vw in views)
+    if p["pairing_gate"] > 0 and all_linked:
+        resid_sigma = pairing_sigma(group, views, p)
+        log.info(
+            "link3d: pairings of fish alone in their blobs reproject to %.2f px (std); "
+            "gate %.1f px",
+            resid_sigma,
+            p["pairing_gate"] * resid_sigma,
+        )
     for fi, f in enumerate(tqdm(frames, desc="link3d", unit="frame", leave=False)):
         active = np.flatnonzero((fi - last) <= p["max_gap_frames"])
         stored.clear()
@@ -435,6 +499,14 @@ def link3d(
             ok = (
                 np.isfinite(g2) & (g2 <= p["innovation_gate"]) & ((hyp_cand >= 0).sum(1) >= 2)[None]
             )
+            if p["pairing_gate"] > 0 and all_linked:
+                # A pairing of candidates that are all alone in their blobs should reproject
+                # like any one fish; far beyond, the views see two fish (a ghost pairing,
+                # which the innovation alone lets through when the prediction sits between
+                # them). Unlinked detections carry no blob count, so no such test.
+                hyp_mer = np.concatenate([mer, pmer], axis=1)
+                far = np.nan_to_num(hyp_rep, nan=0.0) > p["pairing_gate"] * resid_sigma
+                ok &= ~((~hyp_mer).all(axis=0) & far.any(axis=0))[None, :]
             cost = np.where(ok, g2, _BIG)
             if fi > 0:
                 # A candidate alone in its blob now and at the track's last frame keeps its

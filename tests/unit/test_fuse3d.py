@@ -279,3 +279,53 @@ def test_merged_in_both_views_the_3d_ids_follow_the_smaller_merge(stereo_group):
         # each 3D id keeps one top-view id (the smaller merge's) and takes the front's swap
         assert (res.groupby("id")["id_top"].nunique() == 1).all()
         assert (res.groupby("id")["id_front"].nunique() == 2).all()
+
+
+def test_pairing_sigma_follows_the_pairing_residuals(stereo_group):
+    from zf3d.fuse3d import _View, pairing_sigma, with_defaults
+
+    p = with_defaults({})
+    # the residual std of two views is the noise / sqrt(2); never below the 1 px floor
+    for noise, lo, hi in ((0.2, 1.0, 1.0), (3.0, 1.8, 2.5), (6.0, 3.6, 5.0)):
+        _, tracks = _scene(stereo_group)
+        rng = np.random.default_rng(1)
+        frames = np.arange(90)
+        views = []
+        for v in stereo_group.names:
+            t = tracks[v].copy()
+            t[["x", "y"]] += rng.normal(0.0, noise, (len(t), 2))
+            views.append(_View(t, frames))
+        s = pairing_sigma(stereo_group, views, {**p, "gate_mm": 20.0})
+        assert lo <= s <= hi, (noise, s)
+
+
+def test_a_ghost_pairing_of_fish_alone_in_their_blobs_is_rejected(stereo_group):
+    # Fish 0 shares a blob for frames 20-39 (its prediction grows loose), then the front
+    # view loses it for 10 frames, while a false blob sits 16 px beside it there: paired
+    # with fish 0's top view, the false blob misses by 7.5 px per view, inside the
+    # innovation gate but far off any one fish's pairing.
+    n = 90
+    t = np.arange(n, dtype=float)
+    P = np.stack([np.stack([-40 + 1.0 * t, 0.0 * t + dy, 560.0 + 0 * t], 1) for dy in (0.0, 40.0)])
+    lost = (t >= 40) & (t < 50)
+    rows = {"top": [], "front": []}
+    for v in rows:
+        px = np.stack([stereo_group[v].project(P[i]) for i in range(2)])
+        for f in range(n):
+            for i in range(2):
+                if not (v == "front" and i == 0 and lost[f]):
+                    nib = 2 if i == 0 and 20 <= f < 40 else 1
+                    rows[v].append(
+                        {"frame": f, "id": i, "x": px[i, f, 0], "y": px[i, f, 1], "n_in_blob": nib}
+                    )
+            if v == "front" and lost[f]:
+                rows[v].append(
+                    {"frame": f, "id": 2, "x": px[0, f, 0] + 16.0, "y": px[0, f, 1], "n_in_blob": 1}
+                )
+    tracks = {v: pd.DataFrame(r) for v, r in rows.items()}
+    for gate, uses_false_blob in ((0.0, True), (3.0, False)):
+        linked = link3d(stereo_group, tracks, 2, 30.0, {"pairing_gate": gate})
+        there = linked[linked["frame"].between(40, 49)]
+        assert (there["id_front"] == 2).any() == uses_false_blob, f"pairing_gate={gate}"
+        # the rest of the run is one fish per pairing
+        assert linked[linked["frame"] >= 52]["reproj_px"].max() < 0.5
