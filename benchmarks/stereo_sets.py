@@ -1,0 +1,136 @@
+"""3D stages on a set of synthetic stereo recordings: an A/B test bed for ``fuse3d`` changes.
+
+One video's 3D IDF1 moves by 0.1-0.2 with single identity decisions, so a change to the
+3D linker is judged on several recordings: ``--fish5`` stereo sets of 5 fish (synthetic
+seeds ``--seed5`` onwards) and ``--fish10`` of 10 fish (``--seed10`` onwards), each
+``--frames`` long, rendered by :func:`zf3d.synth.make_experiment` without calibration
+boards (the true cameras of ``gt/cameras.yaml`` stand in for a calibration). Every view is
+2D-tracked once (:func:`zf3d.track2d.track_source`, tracker seed ``--tracker-seed``) and
+kept in ``--cache``, so later runs only fuse. Then :func:`zf3d.fuse3d.fuse` runs with each
+``--params`` given (JSON, the ``fuse3d`` section; default: the defaults) and
+:func:`zf3d.evaluate.evaluate` scores the 3D tracks at 10 mm. Prints a Markdown table: per
+parameter set, MOTA / IDF1 / ID switches per recording and the means per fish count.
+
+Usage::
+
+    python benchmarks/stereo_sets.py [--cache DIR] [--fish5 6] [--fish10 4] [--frames 600]
+        [--params '{}' '{"pairing_gate": 0}' ...] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+VIEWS = ("top", "front")
+FPS = 30.0  # make_experiment's default frame rate
+
+
+def _make(job: tuple) -> str:
+    from zf3d.synth import make_experiment
+
+    out, fish, frames, seed = job
+    if not (out / "gt" / "tracks3d.csv").is_file():
+        make_experiment(out, fish=fish, frames=frames, seed=seed, n_boards=0)
+    return out.name
+
+
+def _track(job: tuple) -> str:
+    from zf3d.io.tables import write_table
+    from zf3d.io.video import FrameSource
+    from zf3d.track2d import track_source
+
+    exp, view, fish, seed = job
+    out = exp / f"tracks2d_seed{seed}" / f"{view}.csv"
+    if not out.is_file():
+        df = track_source(FrameSource(exp / "videos" / f"{view}.mp4"), fish, {"seed": seed})
+        write_table(df, out)
+    return f"{exp.name}/{view}"
+
+
+def _fuse(job: tuple) -> tuple:
+    import pandas as pd
+
+    from zf3d.evaluate import evaluate
+    from zf3d.fuse3d import fuse
+    from zf3d.io.calibration import read_calibration
+
+    exp, fish, seed, params = job
+    group = read_calibration(exp / "gt" / "cameras.yaml")
+    tracks = {v: pd.read_csv(exp / f"tracks2d_seed{seed}" / f"{v}.csv") for v in VIEWS}
+    res = fuse(group, tracks, fish, FPS, params)
+    m = evaluate(
+        res[["frame", "id", "x", "y", "z"]], pd.read_csv(exp / "gt" / "tracks3d.csv"), 10.0
+    )
+    return m["mota"], m["idf1"], m["num_switches"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", default=str(REPO / "results" / "stereo_sets"))
+    ap.add_argument("--fish5", type=int, default=6, help="number of 5-fish recordings")
+    ap.add_argument("--fish10", type=int, default=4, help="number of 10-fish recordings")
+    ap.add_argument("--seed5", type=int, default=11)
+    ap.add_argument("--seed10", type=int, default=21)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--tracker-seed", type=int, default=0)
+    ap.add_argument("--params", nargs="+", default=["{}"], help="fuse3d sections (JSON)")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    sys.path.insert(0, str(REPO))
+    os.environ.setdefault("TQDM_DISABLE", "1")
+    logging.disable(logging.INFO)
+    try:
+        params = [json.loads(p) for p in a.params]
+    except json.JSONDecodeError as exc:  # a usage error: one line, exit status 1
+        raise SystemExit(
+            f'--params: not JSON ({exc}); e.g. --params {{"pairing_gate": 0}}'
+        ) from None
+    cache = Path(a.cache)
+    sets = [(5, a.seed5 + k) for k in range(a.fish5)] + [
+        (10, a.seed10 + k) for k in range(a.fish10)
+    ]
+    exps = [(cache / f"stereo{n}_seed{s}_{a.frames}f", n, s) for n, s in sets]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(a.workers) as ex:
+        list(ex.map(_make, [(e, n, a.frames, s) for e, n, s in exps]))
+        jobs = [(e, v, n, a.tracker_seed) for e, n, _ in exps for v in VIEWS]
+        list(ex.map(_track, jobs))
+        print(
+            f"recordings and 2D tracks ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr
+        )
+        results = []
+        for p in params:
+            t1 = time.perf_counter()
+            results.append(list(ex.map(_fuse, [(e, n, a.tracker_seed, p) for e, n, _ in exps])))
+            print(f"fuse {json.dumps(p)}: {time.perf_counter() - t1:.0f} s", file=sys.stderr)
+    lines = [
+        f"3D on synthetic stereo sets, {time.strftime('%Y-%m-%d')}, `python "
+        f"benchmarks/stereo_sets.py --fish5 {a.fish5} --fish10 {a.fish10} --seed5 {a.seed5} "
+        f"--seed10 {a.seed10} --frames {a.frames} --tracker-seed {a.tracker_seed}`; "
+        "MOTA / IDF1 / ID switches at 10 mm",
+        "",
+        "| fuse3d | "
+        + " | ".join(f"{n} fish, seed {s}" for n, s in sets)
+        + " | mean 5 fish | mean 10 fish |",
+        "|---" * (len(sets) + 3) + "|",
+    ]
+    for p, res in zip(params, results, strict=True):
+        cells = [f"{m:.3f} / {i:.3f} / {sw}" for m, i, sw in res]
+        for n in (5, 10):
+            r = [x for x, (fish, _) in zip(res, sets, strict=True) if fish == n]
+            mota, idf1, sw = (sum(col) / len(r) for col in zip(*r, strict=True)) if r else (0, 0, 0)
+            cells.append(f"{mota:.3f} / {idf1:.3f} / {sw:.1f}" if r else "-")
+        lines.append(f"| `{json.dumps(p)}` | " + " | ".join(cells) + " |")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
