@@ -509,6 +509,12 @@ def cmd_evaluate(a) -> None:
             f"--crossing-radius {a.crossing_radius}: must be a positive distance (px in 2D, "
             "mm in 3D), e.g. half a body length"
         )
+    if a.crossing_radius is not None and a.n_objects is None:
+        raise Zf3dError(
+            f"--crossing-radius {a.crossing_radius} needs --n-objects (the known number of "
+            "fish): without it the result's points at the rows left out count as false "
+            "positives"
+        )
     if a.crossing_radius is not None:
         partners = crossing_partners(gt, a.crossing_radius)
         log.info("%s: %d crossing-partner rows left out", a.gt, int(partners.sum()))

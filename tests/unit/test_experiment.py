@@ -129,6 +129,8 @@ def test_cli_evaluate_leaves_crossing_partners_out(tmp_path, capsys):
     capsys.readouterr()
     assert main([*args, "--crossing-radius", "0"]) == 2
     assert "--crossing-radius 0.0: must be a positive distance" in capsys.readouterr().err
+    assert main([*args[:-2], "--crossing-radius", "6"]) == 2
+    assert "needs --n-objects" in capsys.readouterr().err
 
 
 def test_cli_mono_detections_are_linked(tmp_path):
