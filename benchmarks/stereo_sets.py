@@ -93,6 +93,16 @@ def main() -> None:
         raise SystemExit(
             f'--params: not JSON ({exc}); e.g. --params {{"pairing_gate": 0}}'
         ) from None
+    from zf3d.fuse3d import DEFAULTS
+
+    for p in params:
+        if not isinstance(p, dict):
+            raise SystemExit(f"--params {json.dumps(p)}: must be a JSON object (fuse3d keys)")
+        bad = sorted(set(p) - set(DEFAULTS))
+        if bad:
+            raise SystemExit(
+                f"--params {json.dumps(p)}: unknown fuse3d key(s) {bad}; known: {sorted(DEFAULTS)}"
+            )
     cache = Path(a.cache)
     sets = [(5, a.seed5 + k) for k in range(a.fish5)] + [
         (10, a.seed10 + k) for k in range(a.fish10)

@@ -497,7 +497,7 @@ def _write_json(obj: dict, path: Path) -> None:
 
 
 def cmd_evaluate(a) -> None:
-    from zf3d.evaluate import crossing_partners, evaluate, format_table
+    from zf3d.evaluate import crossing_partners, evaluate, format_table, position_columns
     from zf3d.io.tables import read_table
 
     res = read_table(a.result, ["frame", "id", "x", "y"])
@@ -516,7 +516,7 @@ def cmd_evaluate(a) -> None:
             "positives"
         )
     if a.crossing_radius is not None:
-        partners = crossing_partners(gt, a.crossing_radius)
+        partners = crossing_partners(gt, a.crossing_radius, cols=position_columns(res, gt))
         log.info("%s: %d crossing-partner rows left out", a.gt, int(partners.sum()))
         gt = gt[~partners]
     metrics = evaluate(res, gt, a.threshold, frames=a.frames, n_objects=a.n_objects)

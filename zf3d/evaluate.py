@@ -79,7 +79,12 @@ def gap_predictions(
     return out
 
 
-def crossing_partners(gt: pd.DataFrame, radius: float) -> np.ndarray:
+def crossing_partners(
+    gt: pd.DataFrame,
+    radius: float,
+    max_gap: int | None = None,
+    cols: list[str] | None = None,
+) -> np.ndarray:
     """Truth rows that stand for a crossing the truth leaves out.
 
     A reference that drops a fish while it crosses another (the id has no row there)
@@ -93,45 +98,81 @@ def crossing_partners(gt: pd.DataFrame, radius: float) -> np.ndarray:
     Parameters
     ----------
     gt : DataFrame
-        ``frame, id`` and positions ``x, y`` (px) or ``x, y, z`` (mm).
+        ``frame, id`` and positions ``x, y`` (px) or ``x, y, z`` (mm); one row per frame
+        and id, any order.
     radius : float
         Largest distance from the missing fish's expected position, in the table's units.
+    max_gap : int, optional
+        Only gaps of at most this many frames are crossings (a fish that left the view
+        for long is not expected anywhere). Default: any length.
+    cols : list of str, optional
+        Position columns (default: ``x, y`` and ``z`` when present), e.g. those the
+        scoring uses.
 
     Returns
     -------
     ndarray, shape (len(gt),), bool
-        True for the crossing partners (scored like the fish the truth leaves out, e.g.
-        ``evaluate(result, gt[~crossing_partners(gt, r)], ..., frames="gt", n_objects=n)``).
+        True for the crossing partners, in the rows' order (scored like the fish the truth
+        leaves out: ``evaluate(result, gt[~crossing_partners(gt, r)], ..., frames="gt",
+        n_objects=n)``).
+
+    Raises
+    ------
+    Zf3dError
+        ``radius`` not positive, a frame number that is not a whole number, or an id with
+        several rows in one frame.
     """
     if not radius > 0:
         raise Zf3dError(f"crossing radius {radius}: must be a positive distance")
-    cols = position_columns(gt, gt)
+    cols = list(cols) if cols is not None else position_columns(gt, gt)
     out = np.zeros(len(gt), dtype=bool)
     ok = gt[cols].notna().all(axis=1).to_numpy()
     if not ok.any():
         return out
-    frame = gt["frame"].to_numpy()[ok].astype(np.int64)
+    fr = gt["frame"].to_numpy(float)[ok]
+    whole = np.isfinite(fr) & (fr == np.round(fr))
+    if not whole.all():
+        raise Zf3dError(
+            f"crossing_partners: frame {fr[~whole][0]!r} is not a whole number; frames count "
+            "from 0 in steps of 1"
+        )
+    frames, fpos = np.unique(fr.astype(np.int64), return_inverse=True)
     ids, col = np.unique(gt["id"].to_numpy()[ok], return_inverse=True)
-    f0 = frame.min()
-    xy = np.full((frame.max() - f0 + 1, len(ids), len(cols)), np.nan)
-    xy[frame - f0, col] = gt[cols].to_numpy(float)[ok]
+    key = fpos * len(ids) + col
+    uniq, counts = np.unique(key, return_counts=True)
+    if (counts > 1).any():
+        k = int(uniq[counts > 1][0])
+        raise Zf3dError(
+            f"crossing_partners: id {ids[k % len(ids)]!r} has {int(counts.max())} rows in "
+            f"frame {frames[k // len(ids)]}; the truth needs one row per frame and id"
+        )
+    xy = np.full((len(frames), len(ids), len(cols)), np.nan)
+    xy[fpos, col] = gt[cols].to_numpy(float)[ok]
     row = np.full(xy.shape[:2], -1)
-    row[frame - f0, col] = np.flatnonzero(ok)
-    # expected positions inside each id's gaps (not before its first or after its last row)
+    row[fpos, col] = np.flatnonzero(ok)
+    present = row >= 0
+    # expected positions inside each id's gaps (not before its first or after its last
+    # row), interpolated over frame numbers (frames without any row are not in the grid)
     expected = np.stack(
         [
-            pd.DataFrame(xy[..., a]).interpolate(limit_area="inside").to_numpy()
+            pd.DataFrame(xy[..., a], index=frames)
+            .interpolate(method="index", limit_area="inside")
+            .to_numpy()
             for a in range(len(cols))
         ],
         axis=-1,
     )
-    missing = np.isnan(xy[..., 0]) & ~np.isnan(expected[..., 0])
-    for fi in np.flatnonzero(missing.any(axis=1) & (row >= 0).any(axis=1)):
-        present = np.flatnonzero(row[fi] >= 0)
-        d = np.linalg.norm(expected[fi, missing[fi]][:, None] - xy[fi, present][None], axis=-1)
+    missing = ~present & ~np.isnan(expected[..., 0])
+    if max_gap is not None:
+        seen = pd.DataFrame(np.where(present, frames[:, None], np.nan))
+        gap = seen.bfill().to_numpy() - seen.ffill().to_numpy() - 1
+        missing &= gap <= max_gap
+    for fi in np.flatnonzero(missing.any(axis=1) & present.any(axis=1)):
+        here = np.flatnonzero(present[fi])
+        d = np.linalg.norm(expected[fi, missing[fi]][:, None] - xy[fi, here][None], axis=-1)
         near = d.argmin(axis=1)
         hit = d[np.arange(len(near)), near] <= radius
-        out[row[fi, present[near[hit]]]] = True
+        out[row[fi, here[near[hit]]]] = True
     return out
 
 

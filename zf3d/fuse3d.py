@@ -101,6 +101,8 @@ class _View:
         The candidate shares its blob with another fish (``n_in_blob > 1``).
     nib : ndarray, shape (n_frames, n_ids), int
         ``n_in_blob`` (1 without that column).
+    counted : bool
+        The tracks have ``n_in_blob``: ``nib == 1`` is a fish known to be alone in its blob.
     ids : ndarray, shape (n_ids,)
         The 2D ids, in column order.
     """
@@ -123,7 +125,8 @@ class _View:
         self.nib = np.ones((len(frames), len(self.ids)), np.int64)
         r = rows["frame"].map(fpos).to_numpy()
         self.xy[r, c] = rows[["x", "y"]].to_numpy(float)
-        if "n_in_blob" in rows.columns:
+        self.counted = "n_in_blob" in rows.columns
+        if self.counted:
             self.merged[r, c] = rows["n_in_blob"].to_numpy() > 1
             self.nib[r, c] = rows["n_in_blob"].to_numpy()
 
@@ -335,7 +338,8 @@ def pairing_sigma(
     ----------
     group : CameraGroup
     views : list of _View
-        The views' candidates (linked 2D tracks with ``n_in_blob``), in camera order.
+        The views' candidates (2D tracks with ``n_in_blob``: a fish is alone where it is
+        1), in camera order.
     params : dict
         ``gate_mm``, ``sigma_isolated_px`` (the floor), ``sigma_merged_px``.
     max_frames : int
@@ -348,10 +352,10 @@ def pairing_sigma(
     floor_px = float(params["sigma_isolated_px"])
     n_frames = views[0].xy.shape[0] if views else 0
     errs = []
-    for fi in range(0, n_frames, max(1, n_frames // max_frames)):
+    for fi in range(0, n_frames, max(1, -(-n_frames // max_frames))):
         xy = []
         for vw in views:
-            alone = np.isfinite(vw.xy[fi]).all(axis=1) & ~vw.merged[fi]
+            alone = np.isfinite(vw.xy[fi]).all(axis=1) & (vw.nib[fi] == 1)
             xy.append(vw.xy[fi][alone])
         if any(len(c) == 0 for c in xy):
             continue
@@ -433,8 +437,9 @@ def link3d(
         if at is None:
             stored[k] = len(rows["frame"]) - 1
 
-    all_linked = all(vw.linked for vw in views)
-    if p["pairing_gate"] > 0 and all_linked:
+    # the pairing gate needs to know which fish are alone: linked 2D tracks with blob counts
+    gate_pairs = p["pairing_gate"] > 0 and all(vw.linked and vw.counted for vw in views)
+    if gate_pairs:
         resid_sigma = pairing_sigma(group, views, p)
         log.info(
             "link3d: pairings of fish alone in their blobs reproject to %.2f px (std); "
@@ -499,14 +504,17 @@ def link3d(
             ok = (
                 np.isfinite(g2) & (g2 <= p["innovation_gate"]) & ((hyp_cand >= 0).sum(1) >= 2)[None]
             )
-            if p["pairing_gate"] > 0 and all_linked:
+            if gate_pairs:
                 # A pairing of candidates that are all alone in their blobs should reproject
                 # like any one fish; far beyond, the views see two fish (a ghost pairing,
                 # which the innovation alone lets through when the prediction sits between
                 # them). Unlinked detections carry no blob count, so no such test.
-                hyp_mer = np.concatenate([mer, pmer], axis=1)
+                alone = np.ones(len(hyp_cand), bool)
+                for v, vw in enumerate(views):
+                    hc = hyp_cand[:, v]
+                    alone &= (hc < 0) | (vw.nib[fi, np.maximum(hc, 0)] == 1)
                 far = np.nan_to_num(hyp_rep, nan=0.0) > p["pairing_gate"] * resid_sigma
-                ok &= ~((~hyp_mer).all(axis=0) & far.any(axis=0))[None, :]
+                ok &= ~(alone & far.any(axis=0))[None, :]
             cost = np.where(ok, g2, _BIG)
             if fi > 0:
                 # A candidate alone in its blob now and at the track's last frame keeps its

@@ -105,6 +105,9 @@ def test_crossing_partners_are_the_rows_next_to_a_fish_the_truth_leaves_out():
     rows += [(k, 1, 40.0, 0.0) for k in (3.0, 4.0, 5.0)]  # the merged blob's centre
     rows += [(k, 2, 80.0 - 10.0 * k, 0.0) for k in f if not 3 <= k <= 5]
     rows += [(k, 3, 40.0, 5.0) for k in f if k >= 4]
+    # fish 4 leaves for good after frame 5: it is expected nowhere (not held at (70, 3),
+    # which fish 1 passes in frame 7)
+    rows += [(k, 4, 70.0, 3.0) for k in f if k <= 5]
     gt = pd.DataFrame(rows, columns=["frame", "id", "x", "y"]).sample(frac=1.0, random_state=1)
     mark = crossing_partners(gt, 15.0)
     assert sorted(gt[mark][["frame", "id"]].itertuples(index=False)) == [(3, 1), (4, 1), (5, 1)]
@@ -112,6 +115,16 @@ def test_crossing_partners_are_the_rows_next_to_a_fish_the_truth_leaves_out():
     assert gt[crossing_partners(gt, 5.0)][["frame", "id"]].values.tolist() == [[4, 1]]
     with pytest.raises(Zf3dError, match="positive"):
         crossing_partners(gt, 0.0)
+    # a gap longer than max_gap is no crossing
+    assert not crossing_partners(gt, 15.0, max_gap=2).any()
+    assert crossing_partners(gt, 15.0, max_gap=3).sum() == 3
+    # frames far apart cost nothing (only the frames present are a grid)
+    far = gt.assign(frame=gt["frame"] * 10**9)
+    assert (crossing_partners(far, 15.0) == mark).all()
+    with pytest.raises(Zf3dError, match="whole number"):
+        crossing_partners(gt.assign(frame=gt["frame"] + 0.5), 15.0)
+    with pytest.raises(Zf3dError, match="rows in frame"):
+        crossing_partners(pd.concat([gt, gt.iloc[:1]]), 15.0)
 
     # a tracker that keeps both fish: its fish 2 passes nearer the blob centre (40, 0) than
     # its fish 1 does in frame 4, so the full truth counts two switches there
@@ -124,7 +137,7 @@ def test_crossing_partners_are_the_rows_next_to_a_fish_the_truth_leaves_out():
     res.loc[(res["id"] == 2) & (res["frame"] == 4), "x"] = 41.0
     res.loc[(res["id"] == 1) & (res["frame"] == 4), "x"] = 37.0
     res = pd.concat([res, gt[gt["id"] == 3]])
-    full = evaluate(res, gt, 5.0, "gt", 4)
-    bodies = evaluate(res, gt[~crossing_partners(gt, 15.0)], 5.0, "gt", 4)
+    full = evaluate(res, gt, 5.0, "gt", 5)
+    bodies = evaluate(res, gt[~crossing_partners(gt, 15.0)], 5.0, "gt", 5)
     assert full["num_switches"] == 2
     assert bodies["num_switches"] == 0 and bodies["idf1"] == 1.0

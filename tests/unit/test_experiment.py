@@ -116,16 +116,24 @@ def test_cli_evaluate_writes_json(tmp_path, capsys):
 
 def test_cli_evaluate_leaves_crossing_partners_out(tmp_path, capsys):
     # fish 1 drops out in frame 1 (crossing fish 0, kept at the blob's centre, x = 5);
-    # the result follows fish 0 itself (x = 0): off by 5 px there, within 6
+    # the result follows both fish (x = 0 and 10): 5 px off that row, beyond the 3 px
+    # match. Fish 2, far away, keeps frame 1 in the scoring.
     gt = tmp_path / "gt.csv"
-    gt.write_text("frame,id,x,y\n0,0,0,0\n0,1,10,0\n1,0,5,0\n2,0,0,0\n2,1,10,0\n")
+    gt.write_text(
+        "frame,id,x,y\n0,0,0,0\n0,1,10,0\n0,2,99,0\n1,0,5,0\n1,2,99,0\n"
+        "2,0,0,0\n2,1,10,0\n2,2,99,0\n"
+    )
     res = tmp_path / "res.csv"
-    res.write_text("frame,id,x,y\n0,0,0,0\n0,1,10,0\n1,0,0,0\n1,1,10,0\n2,0,0,0\n2,1,10,0\n")
-    args = ["evaluate", str(res), str(gt), "--threshold", "3", "--frames", "gt", "--n-objects", "2"]
+    res.write_text(
+        "frame,id,x,y\n" + "".join(f"{f},0,0,0\n{f},1,10,0\n{f},2,99,0\n" for f in range(3))
+    )
+    args = ["evaluate", str(res), str(gt), "--threshold", "3", "--frames", "gt", "--n-objects", "3"]
     assert main([*args, "--json", str(tmp_path / "a.json")]) == 0
     assert main([*args, "--crossing-radius", "6", "--json", str(tmp_path / "b.json")]) == 0
     full, bodies = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
-    assert full["num_misses"] == 1 and bodies["num_misses"] == 0
+    assert full["num_frames"] == bodies["num_frames"] == 3
+    assert full["num_misses"] == 1 and full["num_false_positives"] == 1
+    assert bodies["num_misses"] == 0 and bodies["num_false_positives"] == 0
     capsys.readouterr()
     assert main([*args, "--crossing-radius", "0"]) == 2
     assert "--crossing-radius 0.0: must be a positive distance" in capsys.readouterr().err

@@ -446,13 +446,14 @@ def test_fasttrack_real_data():
     major = p.groupby("tid")["rid"].agg(lambda s: s.value_counts().index[0])
     assert (p["rid"] == p["tid"].map(major)).mean() >= 0.7  # measured 0.84 (seed 0)
     # identity as the benchmark scores it: reference gaps and crossing partners left out
-    # (docs/benchmarks.md; measured IDF1 0.969 and 2 switches, seed 0)
+    # (docs/benchmarks.md; measured IDF1 0.969 and 2 switches, seed 0; with the partners
+    # kept 0.958 and 6)
     from zf3d.evaluate import crossing_partners, evaluate
 
     gt = ref.rename(columns={"xBody": "x", "yBody": "y", "imageNumber": "frame"})
     gt = gt.loc[~crossing_partners(gt, 20.0), ["frame", "id", "x", "y"]]
     m = evaluate(df[["frame", "id", "x", "y"]], gt, 5.0, "gt", 14)
-    assert m["idf1"] >= 0.95 and m["num_switches"] <= 5
+    assert m["idf1"] >= 0.96 and m["num_switches"] <= 4
 
 
 # ----------------------------------------------------------------------------- detections
