@@ -329,3 +329,7 @@ def test_a_ghost_pairing_of_fish_alone_in_their_blobs_is_rejected(stereo_group):
         assert (there["id_front"] == 2).any() == uses_false_blob, f"pairing_gate={gate}"
         # the rest of the run is one fish per pairing
         assert linked[linked["frame"] >= 52]["reproj_px"].max() < 0.5
+    # without blob counts nobody is known to be alone: no gate
+    bare = {v: t.drop(columns="n_in_blob") for v, t in tracks.items()}
+    linked = link3d(stereo_group, bare, 2, 30.0, {"pairing_gate": 3.0})
+    assert (linked[linked["frame"].between(40, 49)]["id_front"] == 2).any()
