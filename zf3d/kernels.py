@@ -288,17 +288,38 @@ def _block_sum(a, n):
 
 
 @_jit
-def _joint_means(pts, on, cx, cy, cos, sin, sa, sb, skip, powers, outside, out):
+def _joint_means(pts, on, cx, cy, cos, sin, sa, sb, skip, powers, outside, lo, hi, out):
     n_part, q = on.shape
+    xs, ys = np.empty(q), np.empty(q)
+    cnt = np.empty(q, dtype=np.int64)
     val = np.empty(q)
     for p in range(n_part):
         for j in range(q):
-            if on[p, j]:
-                c = _cover(np.float64(pts[p, j, 0]), np.float64(pts[p, j, 1]),
-                           cx, cy, cos, sin, sa, sb, skip)  # fmt: skip
-                val[j] = powers[c]
-            else:
-                val[j] = -outside
+            xs[j] = np.float64(pts[p, j, 0])
+            ys[j] = np.float64(pts[p, j, 1])
+            cnt[j] = 0
+        # ellipse by ellipse over all points (a loop the compiler vectorises), each test
+        # the arithmetic of _cover, so the counts are those of _cover bit for bit
+        for e in range(cx.shape[0]):
+            if e == skip:
+                continue
+            # an ellipse farther from the particle's bounding box than its larger half
+            # axis (+ 1 px against rounding) contains none of its points
+            gx = max(lo[p, 0] - cx[e], cx[e] - hi[p, 0], 0.0)
+            gy = max(lo[p, 1] - cy[e], cy[e] - hi[p, 1], 0.0)
+            reach = max(sa[e], sb[e]) + 1.0
+            if gx * gx + gy * gy > reach * reach:
+                continue
+            ce, se, ae, be = cos[e], sin[e], sa[e], sb[e]
+            for j in range(q):
+                dx = xs[j] - cx[e]
+                dy = ys[j] - cy[e]
+                u = (dx * ce + dy * se) / ae
+                v = (dx * -se + dy * ce) / be
+                if u * u + v * v <= 1.0:
+                    cnt[j] += 1
+        for j in range(q):
+            val[j] = powers[cnt[j]] if on[p, j] else -outside
         out[p] = _block_sum(val, q) / q
     return out
 
@@ -314,6 +335,7 @@ def joint_means(
     skip: int,
     powers: np.ndarray,
     outside: float,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """One fish's particle scores in a merged blob (the inner step of
     :func:`zf3d.track2d.joint_weights`).
@@ -335,6 +357,10 @@ def joint_means(
     powers : ndarray, shape (J,)
         ``overlap ** c`` for ``c = 0 .. J - 1``.
     outside : float
+    box : tuple of ndarray, shape (P, 2) each, optional
+        Each particle's points' bounding box ``(pts.min(axis=1), pts.max(axis=1))``
+        (computed if not given; a caller that scores the same points several times passes
+        it). Ellipses far from a particle's box are not tested against its points.
 
     Returns
     -------
@@ -346,8 +372,10 @@ def joint_means(
             f"{PAIRWISE_BLOCK} (the block numpy sums in one piece)"
         )
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    pts = np.ascontiguousarray(pts, dtype=np.float32)
+    lo, hi = point_boxes(pts) if box is None else box
     return _joint_means(
-        np.ascontiguousarray(pts, dtype=np.float32),
+        pts,
         np.ascontiguousarray(on_blob, dtype=np.bool_),
         np.ascontiguousarray(c[:, 0]),
         np.ascontiguousarray(c[:, 1]),
@@ -358,5 +386,41 @@ def joint_means(
         int(skip),
         np.asarray(powers, dtype=np.float64),
         float(outside),
+        np.ascontiguousarray(lo, dtype=np.float64),
+        np.ascontiguousarray(hi, dtype=np.float64),
         np.empty(on_blob.shape[0]),
     )
+
+
+@_jit
+def _point_boxes(pts, lo, hi):
+    n, q = pts.shape[0], pts.shape[1]
+    for i in range(n):
+        x0 = x1 = np.float64(pts[i, 0, 0])
+        y0 = y1 = np.float64(pts[i, 0, 1])
+        for j in range(1, q):
+            x, y = np.float64(pts[i, j, 0]), np.float64(pts[i, j, 1])
+            x0, x1 = min(x0, x), max(x1, x)
+            y0, y1 = min(y0, y), max(y1, y)
+        lo[i, 0], lo[i, 1], hi[i, 0], hi[i, 1] = x0, y0, x1, y1
+
+
+def point_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding boxes of point sets.
+
+    Parameters
+    ----------
+    pts : ndarray, shape (..., q, 2)
+        Points, px (q >= 1).
+
+    Returns
+    -------
+    lo, hi : ndarray, shape (..., 2), float64
+        Smallest and largest x and y of each set.
+    """
+    pts = np.asarray(pts)
+    lead, q = pts.shape[:-2], pts.shape[-2]
+    flat = np.ascontiguousarray(pts.reshape(-1, q, 2))
+    lo, hi = np.empty((flat.shape[0], 2)), np.empty((flat.shape[0], 2))
+    _point_boxes(flat, lo, hi)
+    return lo.reshape(*lead, 2), hi.reshape(*lead, 2)

@@ -58,6 +58,7 @@ from zf3d.kernels import (
     ellipse_labels,
     joint_means,
     label_fractions,
+    point_boxes,
 )
 from zf3d.threads import prefetch
 
@@ -843,10 +844,13 @@ def joint_weights(
     cos2, sin2 = np.cos(d2), np.sin(d2)
     powers = overlap ** np.arange(m, dtype=np.float64)  # overlap ** c by lookup, not pow
     cos, sin, sa, sb = _ellipse_terms(major, minor, ax)
+    lo, hi = point_boxes(pts)  # (m, P, 2) each: the same points in every round
     for _ in range(max(1, rounds)):
         for i in range(m):
             # mean over the points of powers[ellipses of the others covering it] or -outside
-            s = sharpness * joint_means(pts[i], on_blob[i], c, cos, sin, sa, sb, i, powers, outside)
+            s = sharpness * joint_means(
+                pts[i], on_blob[i], c, cos, sin, sa, sb, i, powers, outside, (lo[i], hi[i])
+            )
             wi = np.exp(s - s.max())
             wi /= wi.sum()
             w[i] = wi

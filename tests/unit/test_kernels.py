@@ -12,6 +12,7 @@ from zf3d.kernels import (
     joint_means,
     label_counts,
     label_fractions,
+    point_boxes,
 )
 from zf3d.track2d import ellipse_cover, ellipse_points, lookup_labels, unit_disc_points
 
@@ -109,6 +110,37 @@ def test_joint_means_equal_numpy_where_and_mean(q):
         ref = np.where(on, powers[cover], -0.5).mean(axis=-1)
         got = joint_means(pts, on, centres, np.cos(th), np.sin(th), sa, sb, skip, powers, 0.5)
         np.testing.assert_array_equal(got, ref)
+
+
+def test_joint_means_skip_far_ellipses_without_changing_the_scores():
+    # compact particles (real ellipses) near and far from the others: the bounding-box
+    # skip must leave every score equal to the exhaustive count's
+    rng = np.random.default_rng(7)
+    n_part, n_fish = 300, 5
+    unit = unit_disc_points(80)
+    centres = rng.uniform(0, 200, (n_fish, 2))
+    major, minor = rng.uniform(20, 40, n_fish), rng.uniform(5, 10, n_fish)
+    ang = rng.uniform(-180, 180, n_fish)
+    th = np.radians(ang)
+    sa, sb = np.maximum(0.5 * major, 1.0), np.maximum(0.5 * minor, 1.0)
+    powers = 0.6 ** np.arange(n_fish)
+    pos = rng.uniform(0, 200, (1, n_part, 2))
+    delta = rng.uniform(-180, 180, (1, n_part))
+    pts = ellipse_points(pos, np.array([[30.0]]), np.array([[8.0]]), delta, unit)[0]
+    on = rng.random(pts.shape[:2]) < 0.8
+    lo, hi = point_boxes(pts)
+    np.testing.assert_array_equal(lo, pts.min(axis=1))
+    np.testing.assert_array_equal(hi, pts.max(axis=1))
+    skipped = 0
+    for skip in range(n_fish):
+        others = np.arange(n_fish) != skip
+        cover = ellipse_cover(pts, centres[others], major[others], minor[others], ang[others])
+        ref = np.where(on, powers[cover], 0.0).mean(axis=-1)
+        got = joint_means(pts, on, centres, np.cos(th), np.sin(th), sa, sb, skip, powers, 0.0)
+        np.testing.assert_array_equal(got, ref)
+        gap = np.maximum(np.maximum(lo[:, None] - centres[None], centres[None] - hi[:, None]), 0)
+        skipped += int((np.hypot(*gap.transpose(2, 0, 1))[:, others] > sa[others] + 1).sum())
+    assert skipped > n_part  # the far case was exercised
 
 
 def test_joint_means_refuse_more_points_than_one_summation_block():
