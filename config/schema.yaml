@@ -102,6 +102,7 @@ properties:
       sigma_merged_px: {type: number, exclusiveMinimum: 0, default: 8.0, description: "2D position uncertainty of a fish sharing a blob, px."}
       share_penalty_px: {type: number, minimum: 0, default: 10.0, description: "Extra cost of a second track taking an unlinked detection (one detection standing for merged fish), px."}
       shadow_mm: {type: number, minimum: 0, default: 10.0, description: "A track left without a measurement this close to a measured one is a shadow and re-starts on a pairing nobody explains; with unlinked detections also the distance below which fish are interacting for relink, mm (0: off)."}
+      appearance: {type: boolean, default: true, description: "relink: the fish's body length (mm, from the view where it is steadiest, e.g. the top view) joins the motion in the link costs across interactions."}
       smoother:
         type: object
         default: {}

@@ -60,6 +60,7 @@ DEFAULTS = {
     "sigma_merged_px": 8.0,
     "share_penalty_px": 10.0,
     "shadow_mm": 10.0,
+    "appearance": True,
     "smoother": {
         "enabled": True,
         "measurement_sigma_mm": 1.0,
@@ -72,6 +73,12 @@ DEFAULTS = {
 _BIG = 1e6
 MERGED_CONTINUITY_FISH = 2  # merged_continuity: the smallest merge holds at most this many fish
 MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
+LENGTH_BLOCK_FRAMES = 50  # body_lengths: frames per block of one id for the steadiness
+LENGTH_MAX_SPREAD = 0.1  # body_lengths: a view whose lengths vary more (relative) is not used
+LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
+LENGTH_DIR_FRAMES = 3  # body_lengths: the body's direction from the motion over +- this
+LENGTH_MIN_MOTION_MM = 3.0  # ... where the fish moved at least this far, mm
+LENGTH_MIN_FORESHORTENING = 0.7  # ... and the body is seen at least this side-on (sin)
 SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
 COV_ENTRIES = {
     "cov_xx": (0, 0),
@@ -716,11 +723,100 @@ def _gap_rows(linked: pd.DataFrame, max_gap: int) -> pd.DataFrame:
     return out.assign(n_views=0, shared=False, _fill=True)
 
 
+def body_lengths(
+    group: CameraGroup, linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]
+) -> tuple[np.ndarray, str | None]:
+    """Body length of the fish of every 3D row, mm, from the view where it is steadiest.
+
+    A view's length of a fish alone in its blob (``n_in_blob == 1``) is its 2D ellipse's
+    ``major`` (px) times the view's local scale at the 3D point (mm/px: the mean of the
+    projected lengths of two 1 mm steps perpendicular to the line of sight, so refraction
+    and distortion are included). A top view sees the body foreshortened only by its
+    pitch; a side view by the heading too, so its lengths vary far more. The view used is
+    the one whose lengths vary least within blocks of :data:`LENGTH_BLOCK_FRAMES` frames of
+    one id (median absolute deviation / median); none if that exceeds
+    :data:`LENGTH_MAX_SPREAD`.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    linked : DataFrame
+        ``frame, id, x, y, z`` (mm) and ``id_<view>`` (the 2D id used, -1 if none).
+    tracks : dict of str to DataFrame
+        2D tracks per view; views without ``major`` and ``n_in_blob`` are skipped.
+
+    Returns
+    -------
+    lengths : ndarray, shape (len(linked),)
+        mm; NaN where the chosen view does not see the fish alone (or no view is used).
+    view : str or None
+        The view used.
+    """
+    X = linked[["x", "y", "z"]].to_numpy(float)
+    # the body's direction: the motion over +-LENGTH_DIR_FRAMES frames of the same id
+    key = linked["id"].to_numpy() * (1 << 32) + linked["frame"].to_numpy()
+    pos = pd.DataFrame(X, index=key)
+    pos = pos[~pos.index.duplicated()]
+    k = LENGTH_DIR_FRAMES
+    ahead = pos.reindex(key + k).to_numpy(float)
+    behind = pos.reindex(key - k).to_numpy(float)
+    motion = ahead - behind
+    speed = np.linalg.norm(motion, axis=1)
+    moving = speed > LENGTH_MIN_MOTION_MM
+    u = motion / np.where(moving, speed, 1.0)[:, None]
+    best, best_spread = None, LENGTH_MAX_SPREAD
+    for v, t in tracks.items():
+        col = f"id_{v}"
+        if col not in linked or not {"major", "n_in_blob"} <= set(t) or v not in group.names:
+            continue
+        obs = t[["frame", "id", "major", "n_in_blob"]].rename(columns={"id": col})
+        # (external detections carry no 2D identity, id -1: nothing to look up)
+        obs = obs[obs[col] >= 0].drop_duplicates(["frame", col])
+        m = linked[["frame", col]].merge(obs, on=["frame", col], how="left")
+        ok = (m["n_in_blob"].to_numpy(float) == 1) & np.isfinite(m["major"].to_numpy(float))
+        ok &= np.isfinite(X).all(axis=1) & moving
+        cam = group[v]
+        sight = X - cam.center
+        sight /= np.linalg.norm(sight, axis=1, keepdims=True)
+        # a body seen at angle a to the line of sight shows sin(a) of its length
+        fore = np.sqrt(np.clip(1.0 - np.einsum("ij,ij->i", u, sight) ** 2, 0.0, 1.0))
+        ok &= fore > LENGTH_MIN_FORESHORTENING
+        if ok.sum() < LENGTH_MIN_ROWS:
+            continue
+        sight = sight[ok]
+        # two unit steps across the line of sight (crossed with the axis least along it)
+        e1 = np.cross(sight, np.eye(3)[np.argmin(np.abs(sight), axis=1)])
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(sight, e1)
+        p0 = cam.project(X[ok])
+        px_per_mm = 0.5 * (
+            np.linalg.norm(cam.project(X[ok] + e1) - p0, axis=1)
+            + np.linalg.norm(cam.project(X[ok] + e2) - p0, axis=1)
+        )
+        length = np.full(len(X), np.nan)
+        length[ok] = m["major"].to_numpy(float)[ok] / px_per_mm / fore[ok]
+        block = pd.DataFrame(
+            {"id": linked["id"].to_numpy()[ok], "b": linked["frame"].to_numpy()[ok]}
+        )
+        block["b"] //= LENGTH_BLOCK_FRAMES
+        med = pd.Series(length[ok]).groupby([block["id"], block["b"]]).transform("median")
+        spread = float(np.median(np.abs(length[ok] - med)) / np.median(length[ok]))
+        log.info(
+            "body length in view %s: median %.1f mm, spread %.3f", v, np.median(length[ok]), spread
+        )
+        if spread < best_spread:
+            best, best_spread, out = v, spread, length
+    if best is None:
+        return np.full(len(X), np.nan), None
+    return out, best
+
+
 def relink(
     linked: pd.DataFrame,
     tracks: dict[str, pd.DataFrame],
     near_mm: float = 10.0,
     max_gap: int = 15,
+    cameras: CameraGroup | None = None,
 ) -> pd.DataFrame:
     """Re-decide 3D identities across interactions, offline, with the motion on both sides.
 
@@ -746,6 +842,9 @@ def relink(
     max_gap : int
         With unlinked candidates, gaps of a track up to this many frames are bridged
         when the fish stays away from the others.
+    cameras : CameraGroup, optional
+        With the cameras, the link costs include the body length (mm) of
+        :func:`body_lengths`: the stitch's length term on the tracklets' median lengths.
 
     Returns
     -------
@@ -783,13 +882,15 @@ def relink(
     if not alone.any():
         return linked.drop(columns="_fill")
     group = np.where(np.isfinite(group), np.maximum(group, 2), 2).astype(np.int64)
-    # (the top view's body length as an appearance term was tried: 3D IDF1 over the demo's
-    # three tracker seeds 0.854 -> 0.830, so the link costs are motion only)
     df = linked.assign(n_in_blob=np.where(alone, 1, group), coasting=False)
+    if cameras is not None:
+        lengths, view = body_lengths(cameras, linked, tracks)
+        if view is not None:
+            df["major"] = lengths
     df = df.assign(_row=np.arange(len(df)))
     # link3d's positions are Kalman-filtered: no position noise in their velocities
     out = stitch(df, None, ("x", "y", "z"), complete=False, filtered=True)  # logs the changes
-    out = out[~out["_fill"].to_numpy(bool)]
+    out = out[~out["_fill"].to_numpy(bool)].drop(columns="major", errors="ignore")
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())
     log.info("relink: %d of %d 3D rows changed identity", changed, int((~df["_fill"]).sum()))
     return out.drop(columns=["n_in_blob", "coasting", "_row", "_fill"]).reset_index(drop=True)
@@ -835,7 +936,8 @@ def fuse(
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
     linked = link3d(group, tracks, n_fish, fps, p)
     if p["relink"]:
-        linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"])
+        cams = group if p["appearance"] else None
+        linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams)
     out = []
     sm = p["smoother"]
     # One smoothing run per segment: a track lost for longer than max_gap_frames is not

@@ -333,3 +333,84 @@ def test_a_ghost_pairing_of_fish_alone_in_their_blobs_is_rejected(stereo_group):
     bare = {v: t.drop(columns="n_in_blob") for v, t in tracks.items()}
     linked = link3d(stereo_group, bare, 2, 30.0, {"pairing_gate": 3.0})
     assert (linked[linked["frame"].between(40, 49)]["id_front"] == 2).any()
+
+
+def _parallel_pair(group, n_frames=80, lengths=(30.0, 36.0)):
+    """Two fish swimming side by side (same velocity), merged in both views over frames
+    35-44, in which they change lanes (2 mm either side of the middle, no sideways speed
+    before or after). The online linker kept the lanes, so the 3D ids swap fish after the
+    merge. The 2D majors are the projected lengths of the bodies (along the motion)."""
+    t = np.arange(n_frames, dtype=float)
+    direction = np.array([1.0, 0.3, 0.1]) / np.linalg.norm([1.0, 0.3, 0.1])
+    side = np.array([-0.3, 1.0, 0.0]) / np.linalg.norm([-0.3, 1.0, 0.0])
+    lane = np.cos(np.pi * np.clip((t - 35) / 10, 0, 1))  # 1 -> -1 over the merge
+    merge = (t >= 35) & (t < 45)
+    rows, rows2d, paths = [], [], []
+    for i, L in enumerate(lengths):
+        sign = 1.0 if i == 0 else -1.0
+        P = np.array([-80.0, -20.0, 560.0]) + 1.5 * t[:, None] * direction
+        P = P + (2.0 * sign * lane)[:, None] * side
+        paths.append(P)
+        ends = [group.project(P + s * 0.5 * L * direction) for s in (1.0, -1.0)]
+        major = np.linalg.norm(ends[0] - ends[1], axis=-1)  # (n_cams, n_frames)
+        for f in range(n_frames):
+            k = 1 - i if f >= 45 else i
+            rows.append((f, k, *P[f], 2, 0.5, i, i))
+            for c, v in enumerate(group.names):
+                rows2d.append((v, f, i, 2 if merge[f] else 1, major[c, f]))
+    linked = pd.DataFrame(
+        rows, columns=["frame", "id", "x", "y", "z", "n_views", "reproj_px", "id_top", "id_front"]
+    )
+    t2 = pd.DataFrame(rows2d, columns=["view", "frame", "id", "n_in_blob", "major"])
+    return linked, {v: g.drop(columns="view") for v, g in t2.groupby("view")}, paths
+
+
+def test_body_lengths_from_the_steadiest_view(stereo_group):
+    from zf3d.fuse3d import body_lengths
+
+    linked, tracks, _ = _parallel_pair(stereo_group)
+    rng = np.random.default_rng(0)
+    # the front view's majors wobble (e.g. the tail beat seen side-on): the top view is used
+    front = tracks["front"]
+    tracks["front"] = front.assign(major=front["major"] * rng.uniform(0.6, 1.4, len(front)))
+    lengths, view = body_lengths(stereo_group, linked, tracks)
+    assert view == "top"
+    nib = linked.merge(
+        tracks["top"].rename(columns={"id": "id_top"}), on=["frame", "id_top"], how="left"
+    )["n_in_blob"]
+    assert np.isnan(lengths[nib.to_numpy() == 2]).all()  # only fish alone in their blobs
+    used = np.isfinite(lengths)
+    assert used.sum() > 100
+    truth = np.where(linked["id_top"] == 0, 30.0, 36.0)
+    np.testing.assert_allclose(lengths[used], truth[used], rtol=0.01)
+    # no view steady enough: no lengths
+    wobbly = {
+        v: t.assign(major=t["major"] * rng.uniform(0.5, 1.5, len(t))) for v, t in tracks.items()
+    }
+    lengths, view = body_lengths(stereo_group, linked, wobbly)
+    assert view is None and np.isnan(lengths).all()
+    # external detections (no 2D identity): nothing to look up
+    unlinked = {v: t.assign(id=-1) for v, t in tracks.items()}
+    lengths, view = body_lengths(stereo_group, linked, unlinked)
+    assert view is None and np.isnan(lengths).all()
+
+
+def test_relink_tells_parallel_fish_apart_by_their_body_lengths(stereo_group):
+    from zf3d.fuse3d import relink
+
+    linked, tracks, paths = _parallel_pair(stereo_group)
+
+    def same_fish_early_and_late(out):
+        ids = []
+        for f in (10, 70):
+            rows = out[out.frame == f]
+            ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - paths[0][f, 1]))]["id"]))
+        return ids[0] == ids[1]
+
+    # the motion cannot tell the two continuations apart: the linker's swap stands
+    assert not same_fish_early_and_late(relink(linked, tracks))
+    # the body lengths can
+    assert same_fish_early_and_late(relink(linked, tracks, cameras=stereo_group))
+    # equal lengths: back to the motion alone
+    linked_eq, tracks_eq, _ = _parallel_pair(stereo_group, lengths=(33.0, 33.0))
+    assert not same_fish_early_and_late(relink(linked_eq, tracks_eq, cameras=stereo_group))
