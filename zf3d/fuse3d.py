@@ -889,7 +889,10 @@ def relink(
             df["major"] = lengths
     df = df.assign(_row=np.arange(len(df)))
     # link3d's positions are Kalman-filtered: no position noise in their velocities
-    out = stitch(df, None, ("x", "y", "z"), complete=False, filtered=True)  # logs the changes
+    # lengths in mm (no depth ambiguity) also re-decide links after a shoal's merge
+    out = stitch(
+        df, None, ("x", "y", "z"), complete=False, filtered=True, locked_by_length="major" in df
+    )  # logs the changes
     out = out[~out["_fill"].to_numpy(bool)].drop(columns="major", errors="ignore")
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())
     log.info("relink: %d of %d 3D rows changed identity", changed, int((~df["_fill"]).sum()))

@@ -285,6 +285,7 @@ def link_costs(
     pf_bonus: float,
     dims=DIMS,
     locked: np.ndarray | None = None,
+    locked_by_length: bool = False,
 ) -> coo_matrix:
     """Sparse costs of linking tracklet ends (rows) to tracklet starts (columns).
 
@@ -304,6 +305,11 @@ def link_costs(
     locked : ndarray of bool, shape (len(ends),), optional
         Ends whose own link (the same id's next tracklet) is kept: it is their only
         candidate, and their own start is no other end's.
+    locked_by_length : bool
+        Locked ends may link to other locked starts after all, by the body-length term
+        alone (no motion term), where both have a length: lengths that are measured
+        without the camera's depth ambiguity (3D, mm) say who is who after a shoal's
+        merge, where the motion does not.
 
     Returns
     -------
@@ -353,7 +359,10 @@ def link_costs(
         end_locked[own_r_a[lock_r]] = True
         start_locked = np.zeros(len(starts), bool)
         start_locked[own_c_a[lock_r]] = True
-        feasible &= same | ~(end_locked[rows] | start_locked[cols])
+        both = end_locked[rows] & start_locked[cols]
+        feasible &= same | ~(end_locked[rows] | start_locked[cols]) | (both & locked_by_length)
+    else:
+        both = np.zeros(rows.size, bool)
     gg = np.maximum(g, 1.0)
     sa = stats["sigma_a"]
     vn = stats.get("velocity_noise", SIGMA_P_PX)
@@ -371,7 +380,11 @@ def link_costs(
         + half_d * np.log(var_s)
     )
     dm = ends["major"].to_numpy(float)[rows] - starts["major"].to_numpy(float)[cols]
-    cost += np.where(np.isfinite(dm), 0.25 * (dm / stats["sigma_major"]) ** 2, 0.0)
+    length_term = np.where(np.isfinite(dm), 0.25 * (dm / stats["sigma_major"]) ** 2, 0.0)
+    cost += length_term
+    if locked_by_length:
+        feasible &= ~both | same | np.isfinite(dm)
+        cost = np.where(both, length_term, cost)  # (a closed sub-problem: its own scale)
     cost -= np.where(same, pf_bonus, 0.0)
     rows, cols, c = rows[feasible], cols[feasible], cost[feasible]
     c = c - c.min() + 1.0 if c.size else c  # the matcher treats 0 as "no edge"
@@ -466,6 +479,7 @@ def stitch(
     dims=DIMS,
     complete: bool = True,
     filtered: bool = False,
+    locked_by_length: bool = False,
 ) -> pd.DataFrame:
     """Re-decide identities across merges of a 2D track table.
 
@@ -489,6 +503,9 @@ def stitch(
         Kalman filter), not per-frame measurements: their errors are correlated from
         frame to frame, so a tracklet end's velocity has no position-noise term
         (:func:`velocity_sigma` with ``sigma_p`` 0).
+    locked_by_length : bool
+        After merges of more than ``max_group`` fish, links are re-decided by the body
+        length (``major``) alone (:func:`link_costs`); for 3D tracks with lengths in mm.
 
     Returns
     -------
@@ -530,6 +547,7 @@ def stitch(
             float(p["pf_bonus"]),
             dims,
             locked,
+            locked_by_length,
         )
         r, c = min_weight_full_bipartite_matching(cost.tocsr())
         nxt.loc[ends.index[r]] = starts.index[c]

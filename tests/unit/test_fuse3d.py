@@ -414,3 +414,13 @@ def test_relink_tells_parallel_fish_apart_by_their_body_lengths(stereo_group):
     # equal lengths: back to the motion alone
     linked_eq, tracks_eq, _ = _parallel_pair(stereo_group, lengths=(33.0, 33.0))
     assert not same_fish_early_and_late(relink(linked_eq, tracks_eq, cameras=stereo_group))
+    # a merge of more fish than the stitch's max_group in every view (a shoal): the
+    # motion leaves the linker's identities as they are, the lengths still decide
+    shoal = {v: t.assign(n_in_blob=t["n_in_blob"].replace(2, 5)) for v, t in tracks.items()}
+    out = relink(linked, shoal, cameras=stereo_group)
+    assert same_fish_early_and_late(out)
+    kept = relink(linked, shoal)
+    by = ["frame", "id"]
+    pd.testing.assert_frame_equal(
+        kept.sort_values(by).reset_index(drop=True), linked.sort_values(by).reset_index(drop=True)
+    )
