@@ -75,6 +75,11 @@ MERGED_CONTINUITY_FISH = 2  # merged_continuity: the smallest merge holds at mos
 MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
 LENGTH_BLOCK_FRAMES = 50  # body_lengths: frames per block of one id for the steadiness
 LENGTH_MAX_SPREAD = 0.1  # body_lengths: a view whose lengths vary more (relative) is not used
+# relink's length term: a tracklet's median length is off by LENGTH_SIGMA_MM however long
+# it is, plus LENGTH_SIGMA_FRAME_MM / sqrt(its lengths) (tracklet medians of one fish
+# differ by 0.23 mm MAD, heavy-tailed; fitted on the stereo A/B sets, docs/benchmarks.md)
+LENGTH_SIGMA_MM = 0.3
+LENGTH_SIGMA_FRAME_MM = 1.0
 LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
 LENGTH_DIR_FRAMES = 3  # body_lengths: the body's direction from the motion over +- this
 LENGTH_MIN_MOTION_MM = 3.0  # ... where the fish moved at least this far, mm
@@ -891,7 +896,13 @@ def relink(
     # link3d's positions are Kalman-filtered: no position noise in their velocities
     # lengths in mm (no depth ambiguity) also re-decide links after a shoal's merge
     out = stitch(
-        df, None, ("x", "y", "z"), complete=False, filtered=True, locked_by_length="major" in df
+        df,
+        None,
+        ("x", "y", "z"),
+        complete=False,
+        filtered=True,
+        locked_by_length="major" in df,
+        length_noise=(LENGTH_SIGMA_MM, LENGTH_SIGMA_FRAME_MM),
     )  # logs the changes
     out = out[~out["_fill"].to_numpy(bool)].drop(columns="major", errors="ignore")
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())

@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 DEFAULTS: dict = {"enabled": True, "max_gap_frames": 300, "pf_bonus": 1.0, "max_group": 3}
 
+LENGTH_HUBER = 2.0  # length_noise: the length term is quadratic up to this many sigma, then linear
 VELOCITY_FRAMES = 4  # frames at a tracklet end used for its velocity
 SIGMA_P_PX = 1.0  # position noise of an isolated fish, px
 GATE_MARGIN_PX = 10.0  # slack of the speed gate, px
@@ -172,6 +173,7 @@ def _tracklet_table(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> pd.DataFram
         tab[c + "0"], tab[c + "1"] = g[c].first(), g[c].last()
     tab["major"] = g["major"].median() if "major" in d else np.nan
     tab["n"] = g.size()
+    tab["n_major"] = g["major"].count() if "major" in d else 0
     for name, part in (("0", first), ("1", last)):
         pg = part.groupby("seg")
         span = (pg["frame"].last() - pg["frame"].first()).to_numpy(float)
@@ -286,6 +288,7 @@ def link_costs(
     dims=DIMS,
     locked: np.ndarray | None = None,
     locked_by_length: bool = False,
+    length_noise: tuple[float, float] | None = None,
 ) -> coo_matrix:
     """Sparse costs of linking tracklet ends (rows) to tracklet starts (columns).
 
@@ -310,6 +313,13 @@ def link_costs(
         alone (no motion term), where both have a length: lengths that are measured
         without the camera's depth ambiguity (3D, mm) say who is who after a shoal's
         merge, where the motion does not.
+    length_noise : tuple of float, optional
+        ``(sigma_median, sigma_frame)``: the length term becomes the robust negative
+        log-likelihood of the two tracklets' median lengths differing by ``dm`` when each
+        median has the error ``sigma_median`` plus ``sigma_frame / sqrt(n)`` for its ``n``
+        lengths (in quadrature), Huber beyond :data:`LENGTH_HUBER` sigma (a tracklet's
+        length can be far off, e.g. two overlapping fish taken for one). Without it: the
+        ``0.25 (dm / sigma_major)^2`` of 2D tracks.
 
     Returns
     -------
@@ -380,7 +390,16 @@ def link_costs(
         + half_d * np.log(var_s)
     )
     dm = ends["major"].to_numpy(float)[rows] - starts["major"].to_numpy(float)[cols]
-    length_term = np.where(np.isfinite(dm), 0.25 * (dm / stats["sigma_major"]) ** 2, 0.0)
+    if length_noise is None:
+        length_term = 0.25 * (dm / stats["sigma_major"]) ** 2
+    else:
+        s_med, s_frame = length_noise
+        n_e = np.maximum(ends["n_major"].to_numpy(float)[rows], 1.0)
+        n_s = np.maximum(starts["n_major"].to_numpy(float)[cols], 1.0)
+        sig = np.sqrt(2.0 * s_med**2 + s_frame**2 * (1.0 / n_e + 1.0 / n_s))
+        z, k = np.abs(dm) / sig, LENGTH_HUBER
+        length_term = np.where(z <= k, 0.5 * z**2, k * z - 0.5 * k**2) + np.log(sig)
+    length_term = np.where(np.isfinite(dm), length_term, 0.0)
     cost += length_term
     if locked_by_length:
         feasible &= ~both | same | np.isfinite(dm)
@@ -480,6 +499,7 @@ def stitch(
     complete: bool = True,
     filtered: bool = False,
     locked_by_length: bool = False,
+    length_noise: tuple[float, float] | None = None,
 ) -> pd.DataFrame:
     """Re-decide identities across merges of a 2D track table.
 
@@ -506,6 +526,8 @@ def stitch(
     locked_by_length : bool
         After merges of more than ``max_group`` fish, links are re-decided by the body
         length (``major``) alone (:func:`link_costs`); for 3D tracks with lengths in mm.
+    length_noise : tuple of float, optional
+        The length term's noise model (:func:`link_costs`), in the units of ``major``.
 
     Returns
     -------
@@ -548,6 +570,7 @@ def stitch(
             dims,
             locked,
             locked_by_length,
+            length_noise,
         )
         r, c = min_weight_full_bipartite_matching(cost.tocsr())
         nxt.loc[ends.index[r]] = starts.index[c]

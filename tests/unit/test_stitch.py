@@ -229,3 +229,31 @@ def test_identity_decisions_score_the_kept_continuation():
     # the motion backs the right identities and contradicts the swapped ones, by as much
     assert (d_right["margin"] > 5).all()
     np.testing.assert_allclose(np.sort(d_wrong["margin"]), np.sort(-d_right["margin"]), atol=1e-6)
+
+
+def test_length_noise_weighs_the_length_difference_by_the_tracklets_lengths_robustly():
+    from zf3d.stitch import LENGTH_HUBER, link_costs
+
+    def table(ids, t0, t1, major, n_major, offset):
+        k = len(ids)
+        cols = {"id": ids, "t0": t0, "t1": t1, "major": major, "n": 20, "n_major": n_major}
+        cols.update({c: np.zeros(k) for c in ("x0", "y0", "x1", "y1", "vx0", "vy0", "vx1", "vy1")})
+        return pd.DataFrame(cols, index=np.arange(k) * 2 + offset)
+
+    ends = table([0, 1, 2], [0, 0, 0], [10, 10, 10], [30.0, 30.0, 30.0], [2, 40, 40], 0)
+    # one start per end, the same motion everywhere: the costs differ by the lengths only
+    starts = table([5, 6, 7], [20, 20, 20], [30, 30, 30], [31.0, 31.0, 45.0], [2, 40, 40], 1)
+    stats = {"sigma_a": 0.3, "speed": 1.0, "max_step": 5.0, "sigma_major": 1.0}
+    s_med, s_frame = 0.3, 1.0
+    c = link_costs(ends, starts, stats, 50, 0.0, length_noise=(s_med, s_frame)).toarray()
+    # the same 1 mm difference says more between long tracklets (2 vs 40 lengths each)
+    assert c[1, 1] > c[0, 0]
+    sig = np.sqrt(2 * s_med**2 + s_frame**2 * (2 / 40))
+    # beyond LENGTH_HUBER sigma the cost grows linearly: a tracklet far off (two fish seen
+    # as one) cannot outweigh everything else
+    z1, z2 = 1.0 / sig, 15.0 / sig
+    assert z2 > z1 > LENGTH_HUBER
+    assert c[1, 2] - c[1, 1] == pytest.approx(LENGTH_HUBER * (z2 - z1))
+    # without the model: the 2D tracks' quadratic term
+    q = link_costs(ends, starts, stats, 50, 0.0).toarray()
+    assert q[1, 2] - q[1, 1] == pytest.approx(0.25 * (15.0**2 - 1.0**2))
