@@ -73,16 +73,17 @@ DEFAULTS = {
 _BIG = 1e6
 MERGED_CONTINUITY_FISH = 2  # merged_continuity: the smallest merge holds at most this many fish
 MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
-LENGTH_BLOCK_FRAMES = 50  # body_lengths: frames per block of one id for the steadiness
+LENGTH_BLOCK_S = 1.5  # body_lengths: the steadiness is measured in blocks this long, s
 LENGTH_MAX_SPREAD = 0.1  # body_lengths: a view whose lengths vary more (relative) is not used
 # relink's length term: a tracklet's median length is off by LENGTH_SIGMA_MM however long
 # it is, plus LENGTH_SIGMA_FRAME_MM / sqrt(its lengths) (tracklet medians of one fish
 # differ by 0.23 mm MAD, heavy-tailed; fitted on the stereo A/B sets, docs/benchmarks.md)
 LENGTH_SIGMA_MM = 0.3
 LENGTH_SIGMA_FRAME_MM = 1.0
+RELINK_TRIM_FRAMES = 3  # relink: frames at each end of a run alone that do not count as alone
 LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
-LENGTH_DIR_FRAMES = 3  # body_lengths: the body's direction from the motion over +- this
-LENGTH_MIN_MOTION_MM = 3.0  # ... where the fish moved at least this far, mm
+LENGTH_DIR_S = 0.1  # body_lengths: the body's direction from the motion over +- this, s
+LENGTH_MIN_SPEED_MM_S = 15.0  # ... where the fish swam at least this fast, mm/s
 LENGTH_MIN_FORESHORTENING = 0.7  # ... and the body is seen at least this side-on (sin)
 SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
 COV_ENTRIES = {
@@ -729,18 +730,21 @@ def _gap_rows(linked: pd.DataFrame, max_gap: int) -> pd.DataFrame:
 
 
 def body_lengths(
-    group: CameraGroup, linked: pd.DataFrame, tracks: dict[str, pd.DataFrame]
+    group: CameraGroup,
+    linked: pd.DataFrame,
+    tracks: dict[str, pd.DataFrame],
+    fps: float = 30.0,
 ) -> tuple[np.ndarray, str | None]:
     """Body length of the fish of every 3D row, mm, from the view where it is steadiest.
 
     A view's length of a fish alone in its blob (``n_in_blob == 1``) is its 2D ellipse's
-    ``major`` (px) times the view's local scale at the 3D point (mm/px: the mean of the
-    projected lengths of two 1 mm steps perpendicular to the line of sight, so refraction
-    and distortion are included). A top view sees the body foreshortened only by its
-    pitch; a side view by the heading too, so its lengths vary far more. The view used is
-    the one whose lengths vary least within blocks of :data:`LENGTH_BLOCK_FRAMES` frames of
-    one id (median absolute deviation / median); none if that exceeds
-    :data:`LENGTH_MAX_SPREAD`.
+    ``major`` (px) divided by the view's scale along the body at the 3D point (px/mm: the
+    projection of a 1 mm segment along the body, so the foreshortening, refraction and
+    distortion are all in). The body's direction is the 3D motion over
+    +-:data:`LENGTH_DIR_S`. A top view sees the body foreshortened only by its pitch, a
+    side view by the heading too, so its lengths vary far more. The view used is the one
+    whose lengths vary least within blocks of :data:`LENGTH_BLOCK_S` of one id (median
+    absolute deviation / median); none if that exceeds :data:`LENGTH_MAX_SPREAD`.
 
     Parameters
     ----------
@@ -749,27 +753,29 @@ def body_lengths(
         ``frame, id, x, y, z`` (mm) and ``id_<view>`` (the 2D id used, -1 if none).
     tracks : dict of str to DataFrame
         2D tracks per view; views without ``major`` and ``n_in_blob`` are skipped.
+    fps : float
+        Frame rate, 1/s.
 
     Returns
     -------
     lengths : ndarray, shape (len(linked),)
-        mm; NaN where the chosen view does not see the fish alone (or no view is used).
+        mm; NaN where the chosen view does not see the fish alone, where the fish moved
+        less than :data:`LENGTH_MIN_SPEED_MM_S` (no direction: a resting fish gets no
+        length), where it is seen closer to end-on than :data:`LENGTH_MIN_FORESHORTENING`
+        (the scale along the body / the scale across the line of sight), or where no view
+        is used.
     view : str or None
         The view used.
     """
     X = linked[["x", "y", "z"]].to_numpy(float)
-    # the body's direction: the motion over +-LENGTH_DIR_FRAMES frames of the same id
-    key = linked["id"].to_numpy() * (1 << 32) + linked["frame"].to_numpy()
-    pos = pd.DataFrame(X, index=key)
-    pos = pos[~pos.index.duplicated()]
-    k = LENGTH_DIR_FRAMES
-    ahead = pos.reindex(key + k).to_numpy(float)
-    behind = pos.reindex(key - k).to_numpy(float)
-    motion = ahead - behind
+    k = max(int(round(LENGTH_DIR_S * fps)), 1)
+    motion = _shifted(linked, X, k, None) - _shifted(linked, X, -k, None)
     speed = np.linalg.norm(motion, axis=1)
-    moving = speed > LENGTH_MIN_MOTION_MM
+    with np.errstate(invalid="ignore"):
+        moving = speed * fps / (2 * k) > LENGTH_MIN_SPEED_MM_S  # NaN: False
     u = motion / np.where(moving, speed, 1.0)[:, None]
-    best, best_spread = None, LENGTH_MAX_SPREAD
+    block_frames = max(int(round(LENGTH_BLOCK_S * fps)), 1)
+    found = None  # (spread, view, lengths) of the steadiest view so far
     for v, t in tracks.items():
         col = f"id_{v}"
         if col not in linked or not {"major", "n_in_blob"} <= set(t) or v not in group.names:
@@ -780,40 +786,76 @@ def body_lengths(
         m = linked[["frame", col]].merge(obs, on=["frame", col], how="left")
         ok = (m["n_in_blob"].to_numpy(float) == 1) & np.isfinite(m["major"].to_numpy(float))
         ok &= np.isfinite(X).all(axis=1) & moving
-        cam = group[v]
-        sight = X - cam.center
-        sight /= np.linalg.norm(sight, axis=1, keepdims=True)
-        # a body seen at angle a to the line of sight shows sin(a) of its length
-        fore = np.sqrt(np.clip(1.0 - np.einsum("ij,ij->i", u, sight) ** 2, 0.0, 1.0))
-        ok &= fore > LENGTH_MIN_FORESHORTENING
         if ok.sum() < LENGTH_MIN_ROWS:
             continue
-        sight = sight[ok]
-        # two unit steps across the line of sight (crossed with the axis least along it)
+        cam = group[v]
+        Xo, uo = X[ok], u[ok]
+        along = np.linalg.norm(cam.project(Xo + 0.5 * uo) - cam.project(Xo - 0.5 * uo), axis=1)
+        # the scale across the line of sight (two unit steps, crossed with the axis least
+        # along it), to tell how side-on the body is seen
+        sight = Xo - cam.center
+        sight /= np.linalg.norm(sight, axis=1, keepdims=True)
         e1 = np.cross(sight, np.eye(3)[np.argmin(np.abs(sight), axis=1)])
         e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
         e2 = np.cross(sight, e1)
-        p0 = cam.project(X[ok])
-        px_per_mm = 0.5 * (
-            np.linalg.norm(cam.project(X[ok] + e1) - p0, axis=1)
-            + np.linalg.norm(cam.project(X[ok] + e2) - p0, axis=1)
+        p0 = cam.project(Xo)
+        across = 0.5 * (
+            np.linalg.norm(cam.project(Xo + e1) - p0, axis=1)
+            + np.linalg.norm(cam.project(Xo + e2) - p0, axis=1)
         )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            length_ok = m["major"].to_numpy(float)[ok] / along
+            side_on = along / across > LENGTH_MIN_FORESHORTENING
+        good = side_on & np.isfinite(length_ok)
+        rows = np.flatnonzero(ok)[good]
+        if rows.size < LENGTH_MIN_ROWS:
+            continue
         length = np.full(len(X), np.nan)
-        length[ok] = m["major"].to_numpy(float)[ok] / px_per_mm / fore[ok]
+        length[rows] = length_ok[good]
         block = pd.DataFrame(
-            {"id": linked["id"].to_numpy()[ok], "b": linked["frame"].to_numpy()[ok]}
+            {"id": linked["id"].to_numpy()[rows], "b": linked["frame"].to_numpy()[rows]}
         )
-        block["b"] //= LENGTH_BLOCK_FRAMES
-        med = pd.Series(length[ok]).groupby([block["id"], block["b"]]).transform("median")
-        spread = float(np.median(np.abs(length[ok] - med)) / np.median(length[ok]))
+        block["b"] //= block_frames
+        med = pd.Series(length[rows]).groupby([block["id"], block["b"]]).transform("median")
+        spread = float(np.median(np.abs(length[rows] - med)) / np.median(length[rows]))
         log.info(
-            "body length in view %s: median %.1f mm, spread %.3f", v, np.median(length[ok]), spread
+            "body length in view %s: median %.1f mm, spread %.3f",
+            v,
+            np.median(length[rows]),
+            spread,
         )
-        if spread < best_spread:
-            best, best_spread, out = v, spread, length
-    if best is None:
+        if spread < LENGTH_MAX_SPREAD and (found is None or spread < found[0]):
+            found = (spread, v, length)
+    if found is None:
         return np.full(len(X), np.nan), None
-    return out, best
+    return found[2], found[1]
+
+
+def _row_keys(linked: pd.DataFrame) -> np.ndarray:
+    """One int64 key per row, ``id * 2**32 + frame``: the row of (id, frame) +- k frames is
+    the key +- k."""
+    return linked["id"].to_numpy().astype(np.int64) * (1 << 32) + linked["frame"].to_numpy(np.int64)
+
+
+def _shifted(linked: pd.DataFrame, values: np.ndarray, k: int, fill) -> np.ndarray:
+    """``values`` of the same id's row ``k`` frames later (earlier for k < 0), ``fill`` where
+    there is none; shape ``values.shape``."""
+    key = _row_keys(linked)
+    s = pd.DataFrame(np.asarray(values).reshape(len(key), -1), index=key)
+    s = s[~s.index.duplicated()]
+    out = s.reindex(key + k).to_numpy()
+    out = np.where(pd.isna(out), fill, out) if fill is not None else out
+    return out.reshape(np.shape(values))
+
+
+def _trim_runs(linked: pd.DataFrame, flag: np.ndarray, k: int) -> np.ndarray:
+    """``flag`` (bool, one per row) less the first and last ``k`` frames of each run of one
+    id (a row stays if the id's rows ``k`` frames before and after are flagged too)."""
+    out = np.asarray(flag, bool).copy()
+    for d in range(1, k + 1):
+        out &= _shifted(linked, flag, d, False).astype(bool)
+        out &= _shifted(linked, flag, -d, False).astype(bool)
+    return out
 
 
 def relink(
@@ -822,6 +864,7 @@ def relink(
     near_mm: float = 10.0,
     max_gap: int = 15,
     cameras: CameraGroup | None = None,
+    fps: float = 30.0,
 ) -> pd.DataFrame:
     """Re-decide 3D identities across interactions, offline, with the motion on both sides.
 
@@ -829,10 +872,12 @@ def relink(
     frames where the fish is alone in its blob in at least one view (its 2D identity there
     is reliable); tracklet ends are re-linked to tracklet starts by the forward and
     backward constant-velocity costs of :func:`zf3d.stitch.link_costs` in 3D (mm), and the
-    measurements inside the interactions follow their chains' interpolation. After an
+    measurements inside the interactions follow their chains' interpolation; each run's
+    first and last :data:`RELINK_TRIM_FRAMES` frames count as interaction. After an
     interaction in which the fish shared a blob with more than the stitch's ``max_group``
-    fish in every view (a shoal), the linker's identities stand (synthetic stereo, 10 fish,
-    tracker seeds 0-2: 3D switches 57 / 61 / 87 -> 46 / 50 / 83).
+    fish in every view (a shoal), the motion does not re-decide the links (synthetic stereo,
+    10 fish, tracker seeds 0-2: 3D switches 57 / 61 / 87 -> 46 / 50 / 83): the linker's
+    identities stand, unless the body lengths (with ``cameras``) say otherwise.
 
     Parameters
     ----------
@@ -849,7 +894,10 @@ def relink(
         when the fish stays away from the others.
     cameras : CameraGroup, optional
         With the cameras, the link costs include the body length (mm) of
-        :func:`body_lengths`: the stitch's length term on the tracklets' median lengths.
+        :func:`body_lengths`: the stitch's robust length term on the tracklets' median
+        lengths (``length_noise``), also after a shoal's merge (``locked_by_length``).
+    fps : float
+        Frame rate, 1/s (for :func:`body_lengths`).
 
     Returns
     -------
@@ -875,6 +923,7 @@ def relink(
     # the smallest blob the fish is in over the views (2: not known), for the stitch's
     # max_group: after a merge of many fish in every view the linker's identities stand
     group = np.full(len(linked), np.inf)
+    alone_2d = np.zeros(len(linked), bool)
     for v, t in tracks.items():
         col = f"id_{v}"
         if col not in linked or "n_in_blob" not in t or v in unlinked:
@@ -882,14 +931,21 @@ def relink(
         nib = t[["frame", "id", "n_in_blob"]].rename(columns={"id": col, "n_in_blob": "_n"})
         m = linked[["frame", col]].merge(nib, on=["frame", col], how="left")
         n_v = m["_n"].to_numpy(float)
-        alone |= n_v == 1
+        alone_2d |= n_v == 1
         group = np.fmin(group, np.where(n_v >= 1, n_v, np.inf))
+    # The first and last frames of a fish's run alone are not used for the links: there
+    # the Kalman-filtered 3D point still lags behind, or is pulled towards, the other fish
+    # of the interaction (its tracklet ends' positions and velocities mislead the motion
+    # costs; RELINK_TRIM_FRAMES 3, the stereo A/B sets: 5 fish IDF1 0.887 -> 0.928, 10 fish
+    # 0.716 -> 0.762, the demo's 3 seeds 0.908 -> 0.984). Detections without 2D identity are
+    # alone only 10 mm from every other fish already (3D-ZeF degraded IDF1 falls with it).
+    alone |= _trim_runs(linked, alone_2d, RELINK_TRIM_FRAMES)
     if not alone.any():
         return linked.drop(columns="_fill")
     group = np.where(np.isfinite(group), np.maximum(group, 2), 2).astype(np.int64)
     df = linked.assign(n_in_blob=np.where(alone, 1, group), coasting=False)
     if cameras is not None:
-        lengths, view = body_lengths(cameras, linked, tracks)
+        lengths, view = body_lengths(cameras, linked, tracks, fps)
         if view is not None:
             df["major"] = lengths
     df = df.assign(_row=np.arange(len(df)))
@@ -951,7 +1007,7 @@ def fuse(
     linked = link3d(group, tracks, n_fish, fps, p)
     if p["relink"]:
         cams = group if p["appearance"] else None
-        linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams)
+        linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams, fps)
     out = []
     sm = p["smoother"]
     # One smoothing run per segment: a track lost for longer than max_gap_frames is not

@@ -358,9 +358,11 @@ def joint_means(
         ``overlap ** c`` for ``c = 0 .. J - 1``.
     outside : float
     box : tuple of ndarray, shape (P, 2) each, optional
-        Each particle's points' bounding box ``(pts.min(axis=1), pts.max(axis=1))``
-        (computed if not given; a caller that scores the same points several times passes
-        it). Ellipses far from a particle's box are not tested against its points.
+        Each particle's points' bounding box (:func:`point_boxes`; computed if not given, a
+        caller that scores the same points several times passes it). An ellipse farther
+        from a particle's box than its larger half axis + 1 px is not tested against its
+        points: none of them can be inside (this takes ``cos**2 + sin**2 == 1`` and
+        positive half axes, as :func:`zf3d.track2d.joint_weights` gives).
 
     Returns
     -------
@@ -374,6 +376,11 @@ def joint_means(
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     pts = np.ascontiguousarray(pts, dtype=np.float32)
     lo, hi = point_boxes(pts) if box is None else box
+    if np.shape(lo) != (pts.shape[0], 2) or np.shape(hi) != (pts.shape[0], 2):
+        raise Zf3dError(
+            f"joint_means: box shapes {np.shape(lo)} / {np.shape(hi)}; expected "
+            f"({pts.shape[0]}, 2) each (one box per particle, point_boxes(pts))"
+        )
     return _joint_means(
         pts,
         np.ascontiguousarray(on_blob, dtype=np.bool_),
@@ -416,7 +423,8 @@ def point_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     lo, hi : ndarray, shape (..., 2), float64
-        Smallest and largest x and y of each set.
+        Smallest and largest x and y of each set (``pts.min(axis=-2)`` and
+        ``pts.max(axis=-2)`` where there is no NaN).
     """
     pts = np.asarray(pts)
     lead, q = pts.shape[:-2], pts.shape[-2]

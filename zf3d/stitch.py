@@ -296,7 +296,7 @@ def link_costs(
     ----------
     ends, starts : DataFrame
         Rows of the tracklet table (``id, t0, t1, x0, y0, x1, y1, vx0, vy0, vx1, vy1, major,
-        n``).
+        n``; with ``length_noise`` also ``n_major``, the lengths behind each median).
     stats : dict
         From :func:`motion_statistics`; optionally ``velocity_noise``, the position noise
         that makes a tracklet end's velocity uncertain (default ``SIGMA_P_PX``; 0 for
@@ -393,7 +393,12 @@ def link_costs(
     if length_noise is None:
         length_term = 0.25 * (dm / stats["sigma_major"]) ** 2
     else:
-        s_med, s_frame = length_noise
+        s_med, s_frame = (float(x) for x in length_noise)
+        if not (s_med > 0 and s_frame >= 0):
+            raise Zf3dError(
+                f"stitch: length_noise = {tuple(length_noise)!r}; sigma_median must be > 0 "
+                "and sigma_frame >= 0"
+            )
         n_e = np.maximum(ends["n_major"].to_numpy(float)[rows], 1.0)
         n_s = np.maximum(starts["n_major"].to_numpy(float)[cols], 1.0)
         sig = np.sqrt(2.0 * s_med**2 + s_frame**2 * (1.0 / n_e + 1.0 / n_s))

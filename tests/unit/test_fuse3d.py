@@ -365,9 +365,18 @@ def _parallel_pair(group, n_frames=80, lengths=(30.0, 36.0)):
     return linked, {v: g.drop(columns="view") for v, g in t2.groupby("view")}, paths
 
 
-def test_body_lengths_from_the_steadiest_view(stereo_group):
+@pytest.mark.parametrize("water", [False, True])
+def test_body_lengths_from_the_steadiest_view(stereo_group, water):
     from zf3d.fuse3d import body_lengths
+    from zf3d.refraction import Interface
 
+    if water:  # a water surface above the fish, a glass front wall before them
+        stereo_group = stereo_group.with_interfaces(
+            {
+                "top": Interface([0, 0, 500], [0, 0, 1], 1.0, 1.333, 0.0),
+                "front": Interface([0, 100, 0], [0, 1, 0], 1.0, 1.333, 5.0),
+            }
+        )
     linked, tracks, _ = _parallel_pair(stereo_group)
     rng = np.random.default_rng(0)
     # the front view's majors wobble (e.g. the tail beat seen side-on): the top view is used
@@ -424,3 +433,20 @@ def test_relink_tells_parallel_fish_apart_by_their_body_lengths(stereo_group):
     pd.testing.assert_frame_equal(
         kept.sort_values(by).reset_index(drop=True), linked.sort_values(by).reset_index(drop=True)
     )
+
+
+def test_trim_runs_drops_the_ends_of_each_ids_runs():
+    from zf3d.fuse3d import _trim_runs
+
+    frames = np.r_[0:10, 0:10]
+    ids = np.r_[[0] * 10, [7] * 10]
+    flag = np.r_[[1, 1, 1, 1, 1, 1, 0, 1, 1, 1], [0, 1, 1, 1, 1, 1, 1, 1, 1, 0]].astype(bool)
+    linked = pd.DataFrame({"frame": frames, "id": ids})
+    one = _trim_runs(linked, flag, 1)
+    # id 0: runs 0-5 and 7-9 -> 1-4 and 8; id 7: run 1-8 -> 2-7 (the ids do not mix)
+    assert np.flatnonzero(one[:10]).tolist() == [1, 2, 3, 4, 8]
+    assert np.flatnonzero(one[10:]).tolist() == [2, 3, 4, 5, 6, 7]
+    assert not _trim_runs(linked, flag, 5).any()
+    shuffled = linked.sample(frac=1.0, random_state=0)
+    back = _trim_runs(shuffled, flag[shuffled.index], 1)
+    np.testing.assert_array_equal(back[np.argsort(shuffled.index)], one)

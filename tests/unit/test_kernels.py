@@ -141,6 +141,8 @@ def test_joint_means_skip_far_ellipses_without_changing_the_scores():
         gap = np.maximum(np.maximum(lo[:, None] - centres[None], centres[None] - hi[:, None]), 0)
         skipped += int((np.hypot(*gap.transpose(2, 0, 1))[:, others] > sa[others] + 1).sum())
     assert skipped > n_part  # the far case was exercised
+    with pytest.raises(Zf3dError, match="box shapes"):
+        joint_means(pts, on, centres, np.cos(th), np.sin(th), sa, sb, 0, powers, 0.0, (lo, hi[:-1]))
 
 
 def test_joint_means_refuse_more_points_than_one_summation_block():

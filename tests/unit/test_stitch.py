@@ -254,6 +254,8 @@ def test_length_noise_weighs_the_length_difference_by_the_tracklets_lengths_robu
     z1, z2 = 1.0 / sig, 15.0 / sig
     assert z2 > z1 > LENGTH_HUBER
     assert c[1, 2] - c[1, 1] == pytest.approx(LENGTH_HUBER * (z2 - z1))
+    with pytest.raises(Zf3dError, match="length_noise"):
+        link_costs(ends, starts, stats, 50, 0.0, length_noise=(0.0, 1.0))
     # without the model: the 2D tracks' quadratic term
     q = link_costs(ends, starts, stats, 50, 0.0).toarray()
     assert q[1, 2] - q[1, 1] == pytest.approx(0.25 * (15.0**2 - 1.0**2))
