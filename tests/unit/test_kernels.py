@@ -92,17 +92,22 @@ def test_ellipse_labels_points_equal_ellipse_points():
     np.testing.assert_array_equal(lab, ellipse_labels(pos, major, minor, delta, unit, labels))
 
 
+def _ellipses(rng, n, span, major_range, minor_range):
+    """n random ellipses: centres, full axes, angles (deg and rad), half axes (>= 1)."""
+    centres = rng.uniform(*span, (n, 2))
+    major, minor = rng.uniform(*major_range, n), rng.uniform(*minor_range, n)
+    ang = rng.uniform(-180, 180, n)
+    sa, sb = np.maximum(0.5 * major, 1.0), np.maximum(0.5 * minor, 1.0)
+    return centres, major, minor, ang, np.radians(ang), sa, sb
+
+
 @pytest.mark.parametrize("q", [5, 8, 80, 128])
 def test_joint_means_equal_numpy_where_and_mean(q):
     rng = np.random.default_rng(q)
     n_part, n_fish = 200, 4
     pts = rng.uniform(0, 100, (n_part, q, 2)).astype(np.float32)
     on = rng.random((n_part, q)) < 0.7
-    centres = rng.uniform(30, 70, (n_fish, 2))
-    major, minor = rng.uniform(20, 60, n_fish), rng.uniform(5, 15, n_fish)
-    ang = rng.uniform(-180, 180, n_fish)
-    th = np.radians(ang)
-    sa, sb = np.maximum(0.5 * major, 1.0), np.maximum(0.5 * minor, 1.0)
+    centres, major, minor, ang, th, sa, sb = _ellipses(rng, n_fish, (30, 70), (20, 60), (5, 15))
     powers = 0.35 ** np.arange(n_fish)
     for skip in range(n_fish):
         others = np.arange(n_fish) != skip
@@ -118,11 +123,7 @@ def test_joint_means_skip_far_ellipses_without_changing_the_scores():
     rng = np.random.default_rng(7)
     n_part, n_fish = 300, 5
     unit = unit_disc_points(80)
-    centres = rng.uniform(0, 200, (n_fish, 2))
-    major, minor = rng.uniform(20, 40, n_fish), rng.uniform(5, 10, n_fish)
-    ang = rng.uniform(-180, 180, n_fish)
-    th = np.radians(ang)
-    sa, sb = np.maximum(0.5 * major, 1.0), np.maximum(0.5 * minor, 1.0)
+    centres, major, minor, ang, th, sa, sb = _ellipses(rng, n_fish, (0, 200), (20, 40), (5, 10))
     powers = 0.6 ** np.arange(n_fish)
     pos = rng.uniform(0, 200, (1, n_part, 2))
     delta = rng.uniform(-180, 180, (1, n_part))
