@@ -75,6 +75,9 @@ MERGED_CONTINUITY_FISH = 2  # merged_continuity: the smallest merge holds at mos
 MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
 LENGTH_BLOCK_S = 1.5  # body_lengths: the steadiness is measured in blocks this long, s
 LENGTH_MAX_SPREAD = 0.1  # body_lengths: a view whose lengths vary more (relative) is not used
+# body_lengths: a length this far (relative) from the view's median is not used: two
+# overlapping fish seen as one (long set, seed 1: 3D IDF1 0.659 -> 0.739; +-30 %: no change)
+LENGTH_MAX_DEVIATION = 0.2
 # relink's length term: a tracklet's median length is off by LENGTH_SIGMA_MM however long
 # it is, plus LENGTH_SIGMA_FRAME_MM / sqrt(its lengths) (tracklet medians of one fish
 # differ by 0.23 mm MAD, heavy-tailed; fitted on the stereo A/B sets, docs/benchmarks.md)
@@ -759,7 +762,8 @@ def body_lengths(
     Returns
     -------
     lengths : ndarray, shape (len(linked),)
-        mm; NaN where the chosen view does not see the fish alone, where the fish moved
+        mm; NaN where the chosen view does not see the fish alone, where the length is
+        more than :data:`LENGTH_MAX_DEVIATION` off the view's median, where the fish moved
         less than :data:`LENGTH_MIN_SPEED_MM_S` (no direction: a resting fish gets no
         length), where it is seen closer to end-on than :data:`LENGTH_MIN_FORESHORTENING`
         (the scale along the body / the scale across the line of sight), or where no view
@@ -807,6 +811,9 @@ def body_lengths(
             length_ok = m["major"].to_numpy(float)[ok] / along
             side_on = along / across > LENGTH_MIN_FORESHORTENING
         good = side_on & np.isfinite(length_ok)
+        if good.any():  # far from every fish's length: two fish seen as one, a part of one
+            typical = np.median(length_ok[good])
+            good &= np.abs(length_ok - typical) < LENGTH_MAX_DEVIATION * typical
         rows = np.flatnonzero(ok)[good]
         if rows.size < LENGTH_MIN_ROWS:
             continue

@@ -393,11 +393,22 @@ def test_body_lengths_from_the_steadiest_view(stereo_group, water):
     truth = np.where(linked["id_top"] == 0, 30.0, 36.0)
     np.testing.assert_allclose(lengths[used], truth[used], rtol=0.01)
     # no view steady enough: no lengths
+    # (fish of one length, two in three of its lengths 15 % too long or too short: inside
+    # the band of plausible lengths, too unsteady to use)
+    linked_eq, tracks_eq, _ = _parallel_pair(stereo_group, lengths=(33.0, 33.0))
     wobbly = {
-        v: t.assign(major=t["major"] * rng.uniform(0.5, 1.5, len(t))) for v, t in tracks.items()
+        v: t.assign(major=t["major"] * rng.choice([0.85, 1.0, 1.15], len(t)))
+        for v, t in tracks_eq.items()
     }
-    lengths, view = body_lengths(stereo_group, linked, wobbly)
+    lengths, view = body_lengths(stereo_group, linked_eq, wobbly)
     assert view is None and np.isnan(lengths).all()
+    # a length far from the others (two fish seen as one) is not used
+    far = tracks["top"].assign(
+        major=tracks["top"]["major"] * np.where(tracks["top"]["frame"] == 60, 1.6, 1.0)
+    )
+    lengths, view = body_lengths(stereo_group, linked, {**tracks, "top": far})
+    assert view == "top" and np.isnan(lengths[linked["frame"].to_numpy() == 60]).all()
+    assert np.isfinite(lengths[linked["frame"].to_numpy() == 59]).all()
     # external detections (no 2D identity): nothing to look up
     unlinked = {v: t.assign(id=-1) for v, t in tracks.items()}
     lengths, view = body_lengths(stereo_group, linked, unlinked)
