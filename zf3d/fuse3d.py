@@ -855,6 +855,31 @@ def _shifted(linked: pd.DataFrame, values: np.ndarray, k: int, fill) -> np.ndarr
     return out.reshape(np.shape(values))
 
 
+def _runs_without(linked: pd.DataFrame, flag: np.ndarray, has: np.ndarray) -> np.ndarray:
+    """Rows of the runs of ``flag`` (consecutive frames of one id) where no row ``has``.
+
+    Parameters
+    ----------
+    linked : DataFrame
+        ``frame, id``.
+    flag, has : ndarray of bool, shape (len(linked),)
+
+    Returns
+    -------
+    ndarray of bool, shape (len(linked),)
+    """
+    order = np.lexsort((linked["frame"].to_numpy(), linked["id"].to_numpy()))
+    f = np.asarray(flag, bool)[order]
+    fid, fr = linked["id"].to_numpy()[order], linked["frame"].to_numpy()[order]
+    new_run = np.ones(len(f), bool)
+    new_run[1:] = (fid[1:] != fid[:-1]) | (fr[1:] != fr[:-1] + 1) | (f[1:] != f[:-1])
+    run = np.cumsum(new_run)
+    n_has = np.bincount(run, weights=np.asarray(has, bool)[order].astype(float))
+    out = np.zeros(len(f), bool)
+    out[order] = f & (n_has[run] == 0)
+    return out
+
+
 def _trim_runs(linked: pd.DataFrame, flag: np.ndarray, k: int) -> np.ndarray:
     """``flag`` (bool, one per row) less the first and last ``k`` frames of each run of one
     id (a row stays if the id's rows ``k`` frames before and after are flagged too)."""
@@ -880,11 +905,15 @@ def relink(
     is reliable); tracklet ends are re-linked to tracklet starts by the forward and
     backward constant-velocity costs of :func:`zf3d.stitch.link_costs` in 3D (mm), and the
     measurements inside the interactions follow their chains' interpolation; each run's
-    first and last :data:`RELINK_TRIM_FRAMES` frames count as interaction. After an
+    first and last :data:`RELINK_TRIM_FRAMES` frames count as interaction, and so, with
+    the body lengths, do runs without a single length (on the 10-fish, 1800-frame
+    recording, 3D IDF1 0.650 / 0.752 / 0.669 -> 0.771 / 0.749 / 0.759). After an
     interaction in which the fish shared a blob with more than the stitch's ``max_group``
-    fish in every view (a shoal), the motion does not re-decide the links (synthetic stereo,
-    10 fish, tracker seeds 0-2: 3D switches 57 / 61 / 87 -> 46 / 50 / 83): the linker's
-    identities stand, unless the body lengths (with ``cameras``) say otherwise.
+    fish in every view (a shoal), the motion alone does not re-decide the links (synthetic
+    stereo, 10 fish, tracker seeds 0-2: 3D switches 57 / 61 / 87 -> 46 / 50 / 83): the
+    linker's identities stand. With the body lengths (``cameras``) every link is
+    re-decided, by the motion and the lengths (wrong links on the 10-fish, 1800-frame
+    recording, tracker seeds 0-2: 17 / 12 / 13 -> 11 / 10 / 8).
 
     Parameters
     ----------
@@ -902,7 +931,7 @@ def relink(
     cameras : CameraGroup, optional
         With the cameras, the link costs include the body length (mm) of
         :func:`body_lengths`: the stitch's robust length term on the tracklets' median
-        lengths (``length_noise``), also after a shoal's merge (``locked_by_length``).
+        lengths (``length_noise``), and links after a shoal's merge are re-decided too.
     fps : float
         Frame rate, 1/s (for :func:`body_lengths`).
 
@@ -955,16 +984,21 @@ def relink(
         lengths, view = body_lengths(cameras, linked, tracks, fps)
         if view is not None:
             df["major"] = lengths
+            # A run alone without a single length (median 8 frames: alone in one view
+            # only, or slow) is a weak step between two tracklets that have lengths:
+            # it counts as interaction, so the lengths on either side meet in one link.
+            alone &= ~_runs_without(df, alone, np.isfinite(lengths))
+            df["n_in_blob"] = np.where(alone, 1, group)
     df = df.assign(_row=np.arange(len(df)))
-    # link3d's positions are Kalman-filtered: no position noise in their velocities
-    # lengths in mm (no depth ambiguity) also re-decide links after a shoal's merge
+    # link3d's positions are Kalman-filtered: no position noise in their velocities.
+    # Lengths in mm (no depth ambiguity) say who is who after a shoal's merge too, where
+    # the motion alone does not: with them no merge is too large to re-decide.
     out = stitch(
         df,
-        None,
+        {"max_group": 0} if "major" in df else None,
         ("x", "y", "z"),
         complete=False,
         filtered=True,
-        locked_by_length="major" in df,
         length_noise=(LENGTH_SIGMA_MM, LENGTH_SIGMA_FRAME_MM),
     )  # logs the changes
     out = out[~out["_fill"].to_numpy(bool)].drop(columns="major", errors="ignore")

@@ -287,7 +287,6 @@ def link_costs(
     pf_bonus: float,
     dims=DIMS,
     locked: np.ndarray | None = None,
-    locked_by_length: bool = False,
     length_noise: tuple[float, float] | None = None,
 ) -> coo_matrix:
     """Sparse costs of linking tracklet ends (rows) to tracklet starts (columns).
@@ -308,11 +307,6 @@ def link_costs(
     locked : ndarray of bool, shape (len(ends),), optional
         Ends whose own link (the same id's next tracklet) is kept: it is their only
         candidate, and their own start is no other end's.
-    locked_by_length : bool
-        Locked ends may link to other locked starts after all, by the body-length term
-        alone (no motion term), where both have a length: lengths that are measured
-        without the camera's depth ambiguity (3D, mm) say who is who after a shoal's
-        merge, where the motion does not.
     length_noise : tuple of float, optional
         ``(sigma_median, sigma_frame)``: the length term becomes the robust negative
         log-likelihood of the two tracklets' median lengths differing by ``dm`` when each
@@ -369,10 +363,7 @@ def link_costs(
         end_locked[own_r_a[lock_r]] = True
         start_locked = np.zeros(len(starts), bool)
         start_locked[own_c_a[lock_r]] = True
-        both = end_locked[rows] & start_locked[cols]
-        feasible &= same | ~(end_locked[rows] | start_locked[cols]) | (both & locked_by_length)
-    else:
-        both = np.zeros(rows.size, bool)
+        feasible &= same | ~(end_locked[rows] | start_locked[cols])
     gg = np.maximum(g, 1.0)
     sa = stats["sigma_a"]
     vn = stats.get("velocity_noise", SIGMA_P_PX)
@@ -406,9 +397,6 @@ def link_costs(
         length_term = np.where(z <= k, 0.5 * z**2, k * z - 0.5 * k**2) + np.log(sig)
     length_term = np.where(np.isfinite(dm), length_term, 0.0)
     cost += length_term
-    if locked_by_length:
-        feasible &= ~both | same | np.isfinite(dm)
-        cost = np.where(both, length_term, cost)  # (a closed sub-problem: its own scale)
     cost -= np.where(same, pf_bonus, 0.0)
     rows, cols, c = rows[feasible], cols[feasible], cost[feasible]
     c = c - c.min() + 1.0 if c.size else c  # the matcher treats 0 as "no edge"
@@ -503,7 +491,6 @@ def stitch(
     dims=DIMS,
     complete: bool = True,
     filtered: bool = False,
-    locked_by_length: bool = False,
     length_noise: tuple[float, float] | None = None,
 ) -> pd.DataFrame:
     """Re-decide identities across merges of a 2D track table.
@@ -528,9 +515,6 @@ def stitch(
         Kalman filter), not per-frame measurements: their errors are correlated from
         frame to frame, so a tracklet end's velocity has no position-noise term
         (:func:`velocity_sigma` with ``sigma_p`` 0).
-    locked_by_length : bool
-        After merges of more than ``max_group`` fish, links are re-decided by the body
-        length (``major``) alone (:func:`link_costs`); for 3D tracks with lengths in mm.
     length_noise : tuple of float, optional
         The length term's noise model (:func:`link_costs`), in the units of ``major``.
 
@@ -574,7 +558,6 @@ def stitch(
             float(p["pf_bonus"]),
             dims,
             locked,
-            locked_by_length,
             length_noise,
         )
         r, c = min_weight_full_bipartite_matching(cost.tocsr())

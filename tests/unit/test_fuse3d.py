@@ -446,6 +446,40 @@ def test_relink_tells_parallel_fish_apart_by_their_body_lengths(stereo_group):
     )
 
 
+def test_relink_does_not_cut_an_interaction_at_a_run_without_lengths(stereo_group):
+    from zf3d.fuse3d import relink
+
+    linked, tracks, paths = _parallel_pair(stereo_group)
+    rng = np.random.default_rng(1)
+    # lengths from the top view only (the front view's wobble); in frames 36-43 of the
+    # merge the front view sees the two fish apart for a moment: a run alone without a
+    # length, in the middle of the lane change
+    front = tracks["front"]
+    front = front.assign(major=front["major"] * rng.uniform(0.6, 1.4, len(front)))
+    front.loc[front["frame"].between(36, 43), "n_in_blob"] = 1
+    tracks = {**tracks, "front": front}
+    out = relink(linked, tracks, cameras=stereo_group)
+    ids = []
+    for f in (10, 70):
+        rows = out[out.frame == f]
+        ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - paths[0][f, 1]))]["id"]))
+    assert ids[0] == ids[1]  # the lengths before and after the merge still decide
+
+
+def test_runs_without_finds_the_runs_that_have_none():
+    from zf3d.fuse3d import _runs_without
+
+    linked = pd.DataFrame({"frame": np.r_[0:8, 0:8], "id": np.r_[[0] * 8, [3] * 8]})
+    flag = np.r_[[1, 1, 0, 1, 1, 1, 0, 1], [1, 1, 1, 1, 0, 0, 1, 1]].astype(bool)
+    has = np.r_[[0, 1, 0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 1, 0, 1, 0]].astype(bool)
+    out = _runs_without(linked, flag, has)
+    # id 0: runs 0-1 (has 1), 3-5 (none), 7 (none); id 3: runs 0-3 (none), 6-7 (has 6)
+    assert np.flatnonzero(out).tolist() == [3, 4, 5, 7, 8, 9, 10, 11]
+    shuffled = linked.sample(frac=1.0, random_state=0)
+    back = _runs_without(shuffled, flag[shuffled.index], has[shuffled.index])
+    np.testing.assert_array_equal(back[np.argsort(shuffled.index)], out)
+
+
 def test_trim_runs_drops_the_ends_of_each_ids_runs():
     from zf3d.fuse3d import _trim_runs
 
