@@ -1,0 +1,167 @@
+"""How many of ``fuse3d.relink``'s link decisions are wrong, against the truth.
+
+3D IDF1 over one recording moves by 0.1-0.2 with single identity decisions; the number of
+wrong links is a steadier measure of a change to the relink. For every recording of the
+``benchmarks/stereo_sets.py`` cache (its 2D tracks of ``--tracker-seed`` must be there),
+this runs :func:`zf3d.fuse3d.fuse` with the true cameras (smoother off: it does not change
+identities) and looks at the stitch inside ``relink``: its tracklets (runs of a fish alone
+in a view) get the truth fish that most of their rows match (3D, Hungarian per frame, 10 mm);
+a link, two tracklets that follow each other in one output chain, is wrong if their truth
+fish differ. Rows outside tracklets (the interactions) are counted too: how many go to a
+chain of another fish. Prints a Markdown table.
+
+Usage::
+
+    python benchmarks/relink_links.py [--cache results/stereo_sets] [--sets stereo10_*]
+        [--tracker-seed 0] [--params '{}']
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+
+REPO = Path(__file__).resolve().parents[1]
+VIEWS = ("top", "front")
+FPS = 30.0
+MATCH_MM = 10.0
+
+
+def _truth_ids(rows: pd.DataFrame, gt: pd.DataFrame) -> np.ndarray:
+    """Truth id of every row (frame, x, y, z; mm), -1 where none is within MATCH_MM."""
+    out = np.full(len(rows), -1)
+    xyz = rows[["x", "y", "z"]].to_numpy(float)
+    gt_by_frame = {f: g for f, g in gt.groupby("frame")}
+    for f, idx in rows.groupby("frame").indices.items():
+        g = gt_by_frame.get(f)
+        if g is None:
+            continue
+        d = np.linalg.norm(xyz[idx][:, None] - g[["x", "y", "z"]].to_numpy(float)[None], axis=-1)
+        d = np.where(np.isfinite(d), d, 1e9)
+        r, c = linear_sum_assignment(d)
+        ok = d[r, c] < MATCH_MM
+        out[idx[r[ok]]] = g["id"].to_numpy()[c[ok]]
+    return out
+
+
+def _majority(values: pd.Series) -> int:
+    return int(values.value_counts().index[0])
+
+
+def score(exp: Path, tracker_seed: int, params: dict) -> dict:
+    """Link and interaction-row figures of one recording."""
+    import zf3d.stitch as st
+    from zf3d.fuse3d import fuse
+    from zf3d.io.calibration import read_calibration
+
+    seen = {}
+    stitch = st.stitch
+
+    def recording_stitch(df, *args, **kwargs):  # relink's call: keep its input and output
+        seen["in"] = df.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
+        seen["out"] = stitch(df, *args, **kwargs)
+        return seen["out"]
+
+    st.stitch = recording_stitch
+    try:
+        group = read_calibration(exp / "gt" / "cameras.yaml")
+        tracks = {v: pd.read_csv(exp / f"tracks2d_seed{tracker_seed}" / f"{v}.csv") for v in VIEWS}
+        n_fish = int(pd.read_csv(exp / "gt" / "tracks3d.csv")["id"].nunique())
+        fuse(group, tracks, n_fish, FPS, {**params, "smoother": {"enabled": False}})
+    finally:
+        st.stitch = stitch
+    if "in" not in seen:
+        return {"recording": exp.name, "tracklets": 0}
+    df, out = seen["in"], seen["out"]
+    gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
+    lab = pd.Series(st.tracklet_labels(df), index=df["_row"].to_numpy())
+    truth = pd.Series(_truth_ids(df, gt), index=df["_row"].to_numpy())
+    rows = out[~out["_fill"].to_numpy(bool)]
+    rows = rows.assign(
+        lab=lab.reindex(rows["_row"]).to_numpy(), t=truth.reindex(rows["_row"]).to_numpy()
+    )
+    known = rows[rows["t"] >= 0]
+    in_tl = known[known["lab"] >= 0]
+    fish_of = in_tl.groupby("lab")["t"].agg(_majority)
+    purity = float((in_tl["t"].to_numpy() == fish_of.reindex(in_tl["lab"]).to_numpy()).mean())
+    # links: consecutive tracklets of one output chain
+    chain = rows[rows["lab"] >= 0].groupby("lab").agg(id=("id", "first"), t0=("frame", "min"))
+    chain = chain.sort_values(["id", "t0"])
+    same_chain = chain["id"].to_numpy()[1:] == chain["id"].to_numpy()[:-1]
+    fa = fish_of.reindex(chain.index[:-1]).to_numpy()
+    fb = fish_of.reindex(chain.index[1:]).to_numpy()
+    judged = same_chain & np.isfinite(fa) & np.isfinite(fb)
+    wrong = judged & (fa != fb)
+    # rows in interactions: the chain's fish (majority over its tracklets) against the row's
+    chain_fish = in_tl.groupby("id")["t"].agg(_majority)
+    gap = known[known["lab"] < 0]
+    gap_wrong = gap["id"].map(chain_fish).to_numpy() != gap["t"].to_numpy()
+    return {
+        "recording": exp.name,
+        "tracklets": int(len(fish_of)),
+        "purity": purity,
+        "links": int(judged.sum()),
+        "wrong": int(wrong.sum()),
+        "rows": int(len(known)),
+        "gap_rows": int(len(gap)),
+        "gap_wrong": int(gap_wrong.sum()),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", default=str(REPO / "results" / "stereo_sets"))
+    ap.add_argument("--sets", default="stereo*", help="glob of recording folders in the cache")
+    ap.add_argument("--tracker-seed", type=int, default=0)
+    ap.add_argument("--params", default="{}", help="fuse3d section (JSON)")
+    a = ap.parse_args()
+    sys.path.insert(0, str(REPO))
+    os.environ.setdefault("TQDM_DISABLE", "1")
+    logging.disable(logging.INFO)
+    try:
+        params = json.loads(a.params)
+    except json.JSONDecodeError as exc:
+        raise SystemExit(
+            f"--params: not JSON ({exc}); e.g. --params '{{\"appearance\": false}}'"
+        ) from None
+    exps = sorted(
+        e
+        for e in Path(a.cache).glob(a.sets)
+        if (e / f"tracks2d_seed{a.tracker_seed}").is_dir() and (e / "gt" / "cameras.yaml").is_file()
+    )
+    if not exps:
+        raise SystemExit(
+            f"{a.cache}: no recording {a.sets!r} with 2D tracks of tracker seed {a.tracker_seed}; "
+            "make them with benchmarks/stereo_sets.py first"
+        )
+    res = [score(e, a.tracker_seed, params) for e in exps]
+    print(
+        f"relink's links against the truth, `python benchmarks/relink_links.py --sets "
+        f"'{a.sets}' --tracker-seed {a.tracker_seed} --params '{json.dumps(params)}'`\n"
+    )
+    print(
+        "| recording | tracklets | purity | links | wrong links | interaction rows | of them wrong |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for r in res:
+        if not r["tracklets"]:
+            print(f"| {r['recording']} | 0 | | | | | |")
+            continue
+        print(
+            f"| {r['recording']} | {r['tracklets']} | {r['purity']:.3f} | {r['links']} | "
+            f"{r['wrong']} | {r['gap_rows']} of {r['rows']} | {r['gap_wrong']} |"
+        )
+    tot = {k: sum(r.get(k, 0) for r in res) for k in ("links", "wrong", "gap_rows", "gap_wrong")}
+    print(f"| all | | | {tot['links']} | {tot['wrong']} | {tot['gap_rows']} | {tot['gap_wrong']} |")
+
+
+if __name__ == "__main__":
+    main()
