@@ -29,6 +29,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
+log = logging.getLogger("relink_links")
+
 REPO = Path(__file__).resolve().parents[1]
 VIEWS = ("top", "front")
 FPS = 30.0
@@ -78,12 +80,15 @@ def score(exp: Path, tracker_seed: int, params: dict) -> dict:
         fuse(group, tracks, n_fish, FPS, {**params, "smoother": {"enabled": False}})
     finally:
         st.stitch = stitch
-    if "in" not in seen:
+    if "in" not in seen:  # (relink imports the stitch when it runs: a call shows here)
+        log.warning("%s: relink did not run the stitch (relink off, or no fish alone)", exp.name)
         return {"recording": exp.name, "tracklets": 0}
     df, out = seen["in"], seen["out"]
     gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
     lab = pd.Series(st.tracklet_labels(df), index=df["_row"].to_numpy())
-    truth = pd.Series(_truth_ids(df, gt), index=df["_row"].to_numpy())
+    real = ~df["_fill"].to_numpy(bool)  # (interpolated rows take no truth fish's match)
+    truth = pd.Series(-1, index=df["_row"].to_numpy())
+    truth[real] = _truth_ids(df[real], gt)
     rows = out[~out["_fill"].to_numpy(bool)]
     rows = rows.assign(
         lab=lab.reindex(rows["_row"]).to_numpy(), t=truth.reindex(rows["_row"]).to_numpy()
@@ -100,9 +105,11 @@ def score(exp: Path, tracker_seed: int, params: dict) -> dict:
     fb = fish_of.reindex(chain.index[1:]).to_numpy()
     judged = same_chain & np.isfinite(fa) & np.isfinite(fb)
     wrong = judged & (fa != fb)
-    # rows in interactions: the chain's fish (majority over its tracklets) against the row's
+    # rows in interactions: the chain's fish (the truth most of its tracklet rows match)
+    # against the row's; rows of chains without such rows are not judged
     chain_fish = in_tl.groupby("id")["t"].agg(_majority)
     gap = known[known["lab"] < 0]
+    gap = gap[gap["id"].isin(chain_fish.index)]
     gap_wrong = gap["id"].map(chain_fish).to_numpy() != gap["t"].to_numpy()
     return {
         "recording": exp.name,
@@ -148,7 +155,8 @@ def main() -> None:
         f"'{a.sets}' --tracker-seed {a.tracker_seed} --params '{json.dumps(params)}'`\n"
     )
     print(
-        "| recording | tracklets | purity | links | wrong links | interaction rows | of them wrong |"
+        "| recording | tracklets | purity | links | wrong links "
+        "| interaction rows (of rows matched to a fish) | of them wrong |"
     )
     print("|---|---|---|---|---|---|---|")
     for r in res:

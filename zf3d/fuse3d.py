@@ -938,8 +938,8 @@ def relink(
     Returns
     -------
     DataFrame
-        ``linked`` with ids changed where the motion favours another continuation (rows
-        inside interactions that no chain takes are dropped).
+        ``linked`` with ids changed where the motion (and the lengths) favour another
+        continuation (rows inside interactions that no chain takes are dropped).
     """
     from zf3d.stitch import stitch
 
@@ -957,7 +957,8 @@ def relink(
     else:
         alone = np.zeros(len(linked), bool)
     # the smallest blob the fish is in over the views (2: not known), for the stitch's
-    # max_group: after a merge of many fish in every view the linker's identities stand
+    # max_group: without lengths, after a merge of many fish in every view the linker's
+    # identities stand
     group = np.full(len(linked), np.inf)
     alone_2d = np.zeros(len(linked), bool)
     for v, t in tracks.items():

@@ -478,6 +478,12 @@ def test_runs_without_finds_the_runs_that_have_none():
     shuffled = linked.sample(frac=1.0, random_state=0)
     back = _runs_without(shuffled, flag[shuffled.index], has[shuffled.index])
     np.testing.assert_array_equal(back[np.argsort(shuffled.index)], out)
+    # a run ends where the id changes (id 1 ends at frame 2, id 2 starts at frame 3) and
+    # where a frame is missing (id 2 skips frame 5)
+    linked = pd.DataFrame({"frame": [0, 1, 2, 3, 4, 6, 7], "id": [1, 1, 1, 2, 2, 2, 2]})
+    flag = np.ones(7, bool)
+    has = np.array([0, 1, 0, 0, 0, 0, 1], bool)
+    assert np.flatnonzero(_runs_without(linked, flag, has)).tolist() == [3, 4]
 
 
 def test_trim_runs_drops_the_ends_of_each_ids_runs():
