@@ -83,6 +83,10 @@ LENGTH_MAX_DEVIATION = 0.2
 # differ by 0.23 mm MAD, heavy-tailed; fitted on the stereo A/B sets, docs/benchmarks.md)
 LENGTH_SIGMA_MM = 0.3
 LENGTH_SIGMA_FRAME_MM = 1.0
+# relink: a row inside a relinked interaction more than a body length from the chain's
+# interpolation is another fish's, not the chain's (10-fish, 1800-frame recording through
+# the workflow: 3D switches 34 / 60 / 31 -> 31 / 48 / 26, IDF1 and MOTA within 0.007)
+RELINK_GAP_ROW_MM = 30.0
 RELINK_TRIM_FRAMES = 3  # relink: frames at each end of a run alone that do not count as alone
 LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
 LENGTH_DIR_S = 0.1  # body_lengths: the body's direction from the motion over +- this, s
@@ -1001,6 +1005,7 @@ def relink(
         complete=False,
         filtered=True,
         length_noise=(LENGTH_SIGMA_MM, LENGTH_SIGMA_FRAME_MM),
+        max_gap_distance=RELINK_GAP_ROW_MM,
     )  # logs the changes
     out = out[~out["_fill"].to_numpy(bool)].drop(columns="major", errors="ignore")
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())

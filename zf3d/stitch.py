@@ -492,6 +492,7 @@ def stitch(
     complete: bool = True,
     filtered: bool = False,
     length_noise: tuple[float, float] | None = None,
+    max_gap_distance: float = np.inf,
 ) -> pd.DataFrame:
     """Re-decide identities across merges of a 2D track table.
 
@@ -517,6 +518,9 @@ def stitch(
         (:func:`velocity_sigma` with ``sigma_p`` 0).
     length_noise : tuple of float, optional
         The length term's noise model (:func:`link_costs`), in the units of ``major``.
+    max_gap_distance : float
+        With ``complete`` False: a row inside a relinked gap farther than this from the
+        chain's interpolation (in the units of ``dims``) is no chain's and is dropped.
 
     Returns
     -------
@@ -586,7 +590,7 @@ def stitch(
     new_id = np.full(len(df), -1, dtype=np.int64)
     inside = lab >= 0
     new_id[inside] = chain_of.to_numpy()[np.searchsorted(tab.index.to_numpy(), lab[inside])]
-    new_id = _fill_gaps(df, lab, tab, chains, new_id, dims, complete)
+    new_id = _fill_gaps(df, lab, tab, chains, new_id, dims, complete, max_gap_distance)
     out = df.assign(id=new_id)[new_id >= 0]
     if len(out) < len(df):
         log.info("stitch: %d gap rows no chain could take were dropped", len(df) - len(out))
@@ -664,6 +668,7 @@ def _fill_gaps(
     new_id: np.ndarray,
     dims=DIMS,
     complete: bool = True,
+    max_distance: float = np.inf,
 ) -> np.ndarray:
     """Give the rows outside tracklets to the chains outside tracklets, frame by frame.
 
@@ -672,7 +677,8 @@ def _fill_gaps(
     rows left over go to the chains whose link was changed, by a Hungarian assignment on the
     distance to each chain's Hermite interpolation across its gap. With ``complete``
     False, a chain whose row is missing in a frame goes without, and rows left over after
-    the assignment keep id -1 (dropped by the caller).
+    the assignment, or assigned farther than ``max_distance`` from the chain's
+    interpolation, keep id -1 (dropped by the caller).
     """
     dims = list(dims)
     frames = df["frame"].to_numpy()
@@ -743,11 +749,12 @@ def _fill_gaps(
         if not interp or not left.size:
             continue
         ex = np.stack([expected[cid][k] for cid in interp])
-        cost = np.linalg.norm(xy[left][None, :, :] - ex[:, None, :], axis=-1)
+        dist = np.linalg.norm(xy[left][None, :, :] - ex[:, None, :], axis=-1)
         same = np.array([[prev_row_id.get(cid) == pf_id[r] for r in left] for cid in interp])
-        cost -= CONTINUITY_PX * same
-        ci, ri = linear_sum_assignment(cost)
+        ci, ri = linear_sum_assignment(dist - CONTINUITY_PX * same)
         for a, b in zip(ci, ri, strict=True):
+            if not complete and dist[a, b] > max_distance:
+                continue  # another fish's row: the chain goes without
             new_id[left[b]] = interp[a]
             prev_row_id[interp[a]] = int(pf_id[left[b]])
     return new_id

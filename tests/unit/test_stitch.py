@@ -114,6 +114,22 @@ def test_stitch_undoes_a_swap_at_separation():
     assert _id_at(out, 13, truth[13, 0]) == _id_at(out, 5, truth[5, 0])
 
 
+def test_a_gap_row_far_from_every_interpolation_is_dropped_when_rows_may_be_missing():
+    df, truth = _crossing(swap=True)
+    # in frame 15 of the merge one row lies 60 px off both fish (e.g. a ghost point)
+    far = (df.frame == 15) & (df.id == 0)
+    df.loc[far, "x"] += 60.0
+    kept = stitch(df, complete=False)  # no limit: some chain takes it
+    assert len(kept) == len(df)
+    out = stitch(df, complete=False, max_gap_distance=20.0)
+    assert len(out) == len(df) - 1
+    assert not ((out.frame == 15) & np.isclose(out.x, df.loc[far, "x"].iloc[0])).any()
+    for i in range(2):  # the links are the same
+        assert _id_at(out, 5, truth[5, i]) == _id_at(out, 25, truth[25, i])
+    # a complete table (2D tracks) keeps every row: the limit does not apply
+    assert len(stitch(df, max_gap_distance=20.0)) == len(df)
+
+
 def test_stitch_keeps_a_right_decision_and_can_be_disabled():
     df, _ = _crossing(swap=False)
     out = stitch(df)
