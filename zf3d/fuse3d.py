@@ -85,7 +85,7 @@ LENGTH_SIGMA_MM = 0.3
 LENGTH_SIGMA_FRAME_MM = 1.0
 # relink: a row inside a relinked interaction more than a body length from the chain's
 # interpolation is another fish's, not the chain's (10-fish, 1800-frame recording through
-# the workflow: 3D switches 34 / 60 / 31 -> 31 / 48 / 26, IDF1 and MOTA within 0.007)
+# the workflow: 3D switches 34 / 60 / 31 -> 29 / 48 / 28, IDF1 within 0.001, MOTA 0.009)
 RELINK_GAP_ROW_MM = 30.0
 RELINK_TRIM_FRAMES = 3  # relink: frames at each end of a run alone that do not count as alone
 LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
