@@ -908,7 +908,8 @@ def relink(
     frames where the fish is alone in its blob in at least one view (its 2D identity there
     is reliable); tracklet ends are re-linked to tracklet starts by the forward and
     backward constant-velocity costs of :func:`zf3d.stitch.link_costs` in 3D (mm), and the
-    measurements inside the interactions follow their chains' interpolation; each run's
+    measurements inside the interactions follow their chains' interpolation (none farther
+    than :data:`RELINK_GAP_ROW_MM` from it: that row is dropped); each run's
     first and last :data:`RELINK_TRIM_FRAMES` frames count as interaction, and so, with
     the body lengths, do runs without a single length (on the 10-fish, 1800-frame
     recording, 3D IDF1 0.650 / 0.752 / 0.669 -> 0.771 / 0.749 / 0.759). After an
