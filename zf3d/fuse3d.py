@@ -88,6 +88,10 @@ LENGTH_SIGMA_FRAME_MM = 1.0
 # the workflow: 3D switches 34 / 60 / 31 -> 29 / 48 / 28, IDF1 within 0.001, MOTA 0.009)
 RELINK_GAP_ROW_MM = 30.0
 RELINK_TRIM_FRAMES = 3  # relink: frames at each end of a run alone that do not count as alone
+# ... the same for unlinked candidates, whose runs alone start 10 mm from the other fish
+# already (3D-ZeF degraded, 2 sequences x 3 degradation seeds: wrong links 66 -> 46 of
+# 1089 -> 717; 2 / 3 frames: 56 / 62)
+RELINK_TRIM_FRAMES_UNLINKED = 1
 LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
 LENGTH_DIR_S = 0.1  # body_lengths: the body's direction from the motion over +- this, s
 LENGTH_MIN_SPEED_MM_S = 15.0  # ... where the fish swam at least this fast, mm/s
@@ -918,7 +922,9 @@ def relink(
     stereo, 10 fish, tracker seeds 0-2: 3D switches 57 / 61 / 87 -> 46 / 50 / 83): the
     linker's identities stand. With the body lengths (``cameras``) every link is
     re-decided, by the motion and the lengths (wrong links on the 10-fish, 1800-frame
-    recording, tracker seeds 0-2: 17 / 12 / 13 -> 11 / 10 / 8).
+    recording, tracker seeds 0-2: 17 / 12 / 13 -> 11 / 10 / 8). Without a 2D identity
+    in any view (external detections) the linker's own links get no bonus: they carry no
+    evidence (3D-ZeF degraded, sequence 01, 3 degradation seeds: IDF1 0.597 -> 0.761).
 
     Parameters
     ----------
@@ -959,6 +965,7 @@ def relink(
         linked = linked.sort_values(["frame", "id"], kind="stable").reset_index(drop=True)
         alone = ~linked["shared"].fillna(False).to_numpy(bool)
         alone &= _nearest_other(linked) >= near_mm
+        alone = _trim_runs(linked, alone, RELINK_TRIM_FRAMES_UNLINKED)
     else:
         alone = np.zeros(len(linked), bool)
     # the smallest blob the fish is in over the views (2: not known), for the stitch's
@@ -980,7 +987,7 @@ def relink(
     # of the interaction (its tracklet ends' positions and velocities mislead the motion
     # costs; RELINK_TRIM_FRAMES 3, the stereo A/B sets: 5 fish IDF1 0.887 -> 0.928, 10 fish
     # 0.716 -> 0.762, the demo's 3 seeds 0.908 -> 0.984). Detections without 2D identity are
-    # alone only 10 mm from every other fish already (3D-ZeF degraded IDF1 falls with it).
+    # alone only 10 mm from every other fish already: one frame is trimmed there (above).
     alone |= _trim_runs(linked, alone_2d, RELINK_TRIM_FRAMES)
     if not alone.any():
         return linked.drop(columns="_fill")
@@ -999,6 +1006,11 @@ def relink(
     # link3d's positions are Kalman-filtered: no position noise in their velocities.
     # Lengths in mm (no depth ambiguity) say who is who after a shoal's merge too, where
     # the motion alone does not: with them no merge is too large to re-decide.
+    if len(unlinked) == len(tracks) and "shared" in df:
+        # Without a 2D identity in any view, link3d's own link through an interaction in
+        # which its track shared a detection with another is its Kalman filter's pick of
+        # two equal points, no evidence: it gets no bonus over the motion.
+        df["id_guessed"] = df["shared"].fillna(False).to_numpy(bool)
     out = stitch(
         df,
         {"max_group": 0} if "major" in df else None,
@@ -1011,7 +1023,9 @@ def relink(
     out = out[~out["_fill"].to_numpy(bool)].drop(columns="major", errors="ignore")
     changed = int((out["id"].to_numpy() != df["id"].to_numpy()[out["_row"].to_numpy()]).sum())
     log.info("relink: %d of %d 3D rows changed identity", changed, int((~df["_fill"]).sum()))
-    return out.drop(columns=["n_in_blob", "coasting", "_row", "_fill"]).reset_index(drop=True)
+    helpers = ["n_in_blob", "coasting", "_row", "_fill", "id_guessed"]
+    out = out.drop(columns=helpers, errors="ignore")
+    return out.reset_index(drop=True)
 
 
 def fuse(

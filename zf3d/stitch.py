@@ -184,20 +184,22 @@ def _tracklet_table(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> pd.DataFram
     return tab
 
 
-def gap_group(df: pd.DataFrame, lab: np.ndarray) -> pd.Series:
+def gap_group(df: pd.DataFrame, lab: np.ndarray, column: str = "n_in_blob") -> pd.Series:
     """Largest blob a fish shared in the gap after each of its tracklets.
 
     Parameters
     ----------
     df : DataFrame
-        ``frame, id, n_in_blob``; any row order.
+        ``frame, id`` and ``column``; any row order.
     lab : ndarray, shape (len(df),)
         From :func:`tracklet_labels`.
+    column : str
+        The integer column to take the largest of (``n_in_blob``: the blob size).
 
     Returns
     -------
     Series of int, indexed by tracklet
-        The largest ``n_in_blob`` of the id's rows between the tracklet's end and the id's
+        The largest ``column`` of the id's rows between the tracklet's end and the id's
         next tracklet (0: no such rows, e.g. after the id's last tracklet).
     """
     order = np.lexsort((df["frame"].to_numpy(), df["id"].to_numpy()))
@@ -208,7 +210,7 @@ def gap_group(df: pd.DataFrame, lab: np.ndarray) -> pd.Series:
     gap = (lab_s < 0) & ~np.isnan(seen)
     out = pd.Series(0, index=np.arange(lab.max(initial=-1) + 1), dtype=np.int64)
     if gap.any():
-        nib = pd.Series(df["n_in_blob"].to_numpy()[order][gap])
+        nib = pd.Series(df[column].to_numpy()[order][gap])
         g = nib.groupby(seen[gap].astype(np.int64)).max()
         out.loc[g.index] = g.to_numpy()
     return out
@@ -284,7 +286,7 @@ def link_costs(
     starts: pd.DataFrame,
     stats: dict,
     max_gap: int,
-    pf_bonus: float,
+    pf_bonus: float | np.ndarray,
     dims=DIMS,
     locked: np.ndarray | None = None,
     length_noise: tuple[float, float] | None = None,
@@ -302,8 +304,8 @@ def link_costs(
         filtered positions, see :func:`stitch`).
     max_gap : int
         Largest gap ``t_s - t_e`` considered, frames.
-    pf_bonus : float
-        Cost reduction of the filter's own link (same id), nats.
+    pf_bonus : float or ndarray, shape (len(ends),)
+        Cost reduction of the filter's own link (same id), nats; per end or for all.
     locked : ndarray of bool, shape (len(ends),), optional
         Ends whose own link (the same id's next tracklet) is kept: it is their only
         candidate, and their own start is no other end's.
@@ -397,7 +399,7 @@ def link_costs(
         length_term = np.where(z <= k, 0.5 * z**2, k * z - 0.5 * k**2) + np.log(sig)
     length_term = np.where(np.isfinite(dm), length_term, 0.0)
     cost += length_term
-    cost -= np.where(same, pf_bonus, 0.0)
+    cost -= np.where(same, np.broadcast_to(np.asarray(pf_bonus, float), len(ends))[rows], 0.0)
     rows, cols, c = rows[feasible], cols[feasible], cost[feasible]
     c = c - c.min() + 1.0 if c.size else c  # the matcher treats 0 as "no edge"
     return coo_matrix((c, (rows, cols)), shape=(len(ends), len(starts)))
@@ -500,7 +502,10 @@ def stitch(
     ----------
     df : DataFrame
         Output of :func:`zf3d.track2d.track`: ``frame, id, x, y, major, minor, angle,
-        n_in_blob, coasting``, one row per fish and frame.
+        n_in_blob, coasting``, one row per fish and frame. Optionally ``id_guessed``
+        (bool): rows where the table's id is a guess (e.g. one detection standing for
+        several fish); the filter's own link across a gap holding such a row of its id
+        gets no ``pf_bonus``.
     params : dict, optional
         ``enabled`` (bool), ``max_gap_frames`` (int, frames), ``pf_bonus`` (nats),
         ``max_group`` (fish); see :data:`DEFAULTS`.
@@ -554,12 +559,16 @@ def stitch(
         locked = None
         if p["max_group"] > 0:
             locked = gap_group(df, lab).loc[ends.index].to_numpy() > p["max_group"]
+        bonus = np.full(len(ends), float(p["pf_bonus"]))
+        if "id_guessed" in df:  # the filter's id was a guess in the gap: no evidence
+            guessed = df.assign(_g=df["id_guessed"].to_numpy(bool).astype(np.int64))
+            bonus[gap_group(guessed, lab, "_g").loc[ends.index].to_numpy() > 0] = 0.0
         cost = link_costs(
             ends,
             starts,
             stats,
             int(p["max_gap_frames"]),
-            float(p["pf_bonus"]),
+            bonus,
             dims,
             locked,
             length_noise,

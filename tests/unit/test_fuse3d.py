@@ -501,3 +501,45 @@ def test_trim_runs_drops_the_ends_of_each_ids_runs():
     shuffled = linked.sample(frac=1.0, random_state=0)
     back = _trim_runs(shuffled, flag[shuffled.index], 1)
     np.testing.assert_array_equal(back[np.argsort(shuffled.index)], one)
+
+
+def test_relink_gives_no_bonus_to_the_linkers_own_links_without_2d_identities():
+    from zf3d.fuse3d import relink
+
+    # Two fish swim side by side 20 mm apart (jittered like Kalman-filtered points) through
+    # a 21-frame interaction, after which the online linker swapped them. The motion on
+    # both sides favours undoing the swap, but by less than the stitch's bonus for the
+    # linker's own links (pf_bonus, 1 nat each).
+    rng = np.random.default_rng(0)
+    t = np.arange(80, dtype=float)
+    paths = [
+        np.stack([2.0 * t, np.full_like(t, y0), np.full_like(t, 600.0)], axis=1)
+        + rng.normal(0.0, 0.3, (t.size, 3))
+        for y0 in (10.0, -10.0)
+    ]
+    inter = (t >= 30) & (t <= 50)
+    rows, rows2d = [], []
+    for f in range(t.size):
+        for i, p in enumerate(paths):
+            k = 1 - i if f > 50 else i
+            rows.append((f, k, *p[f], 2, 0.5, i, i, bool(inter[f])))
+            for v in ("top", "front"):
+                rows2d.append((v, f, i, 2 if inter[f] else 1))
+    cols = ["frame", "id", "x", "y", "z", "n_views", "reproj_px", "id_top", "id_front", "shared"]
+    linked = pd.DataFrame(rows, columns=cols)
+    t2 = pd.DataFrame(rows2d, columns=["view", "frame", "id", "n_in_blob"])
+    tracks = {v: g.drop(columns="view") for v, g in t2.groupby("view")}
+
+    def same_fish_before_and_after(out):
+        ids = []
+        for f in (10, 70):
+            rows = out[out.frame == f]
+            ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - paths[0][f, 1]))]["id"]))
+        return ids[0] == ids[1]
+
+    # with 2D identities the linker followed them through the interaction: its links stand
+    assert not same_fish_before_and_after(relink(linked, tracks))
+    # external detections: the linker's links through the interaction are no evidence,
+    # and the motion undoes the swap
+    unlinked = {v: g.assign(id=-1) for v, g in tracks.items()}
+    assert same_fish_before_and_after(relink(linked, unlinked, near_mm=10.0))
