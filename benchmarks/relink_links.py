@@ -10,10 +10,15 @@ a link, two tracklets that follow each other in one output chain, is wrong if th
 fish differ. Rows outside tracklets (the interactions) are counted too: how many go to a
 chain of another fish. Prints a Markdown table.
 
+With ``--zef-seeds 0,1,2`` it judges the 3D-ZeF sequences of ``../shared/data/3dzef``
+instead, from their head points degraded as in ``benchmarks/zef_degraded.py`` (its default
+noise, drop and merge; one run per degradation seed).
+
 Usage::
 
     python benchmarks/relink_links.py [--cache results/stereo_sets] [--sets stereo10_*]
         [--tracker-seed 0] [--params '{}']
+    python benchmarks/relink_links.py --zef-seeds 0,1,2 [--params '{}']
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import json
 import logging
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +41,9 @@ REPO = Path(__file__).resolve().parents[1]
 VIEWS = ("top", "front")
 FPS = 30.0
 MATCH_MM = 10.0
+ZEF = REPO.parent / "shared" / "data" / "3dzef"
+ZEF_FPS = 60.0
+ZEF_DEGRADATION = (2.0, 0.1, 60.0)  # zef_degraded.py's defaults: noise px, dropped, merge px
 
 
 def _truth_ids(rows: pd.DataFrame, gt: pd.DataFrame) -> np.ndarray:
@@ -58,11 +67,13 @@ def _majority(values: pd.Series) -> int:
     return int(values.value_counts().index[0])
 
 
-def score(exp: Path, tracker_seed: int, params: dict) -> dict:
-    """Link and interaction-row figures of one recording."""
+def relink_decisions(group, tracks: dict, n_fish: int, fps: float, params: dict) -> tuple:
+    """Run :func:`zf3d.fuse3d.fuse` (smoother off) and keep the relink stitch's input and output.
+
+    Returns ``(stitch input, stitch output)``, or None when the relink did not run the stitch.
+    """
     import zf3d.stitch as st
     from zf3d.fuse3d import fuse
-    from zf3d.io.calibration import read_calibration
 
     seen = {}
     stitch = st.stitch
@@ -74,17 +85,21 @@ def score(exp: Path, tracker_seed: int, params: dict) -> dict:
 
     st.stitch = recording_stitch
     try:
-        group = read_calibration(exp / "gt" / "cameras.yaml")
-        tracks = {v: pd.read_csv(exp / f"tracks2d_seed{tracker_seed}" / f"{v}.csv") for v in VIEWS}
-        n_fish = int(pd.read_csv(exp / "gt" / "tracks3d.csv")["id"].nunique())
-        fuse(group, tracks, n_fish, FPS, {**params, "smoother": {"enabled": False}})
+        fuse(group, tracks, n_fish, fps, {**params, "smoother": {"enabled": False}})
     finally:
         st.stitch = stitch
-    if "in" not in seen:  # (relink imports the stitch when it runs: a call shows here)
-        log.warning("%s: relink did not run the stitch (relink off, or no fish alone)", exp.name)
-        return {"recording": exp.name, "tracklets": 0}
-    df, out = seen["in"], seen["out"]
-    gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
+    # (relink imports the stitch when it runs: a call shows here)
+    return (seen["in"], seen["out"]) if "in" in seen else None
+
+
+def judge(name: str, decisions: tuple | None, gt: pd.DataFrame) -> dict:
+    """Link and interaction-row figures of one recording's relink against the truth."""
+    import zf3d.stitch as st
+
+    if decisions is None:
+        log.warning("%s: relink did not run the stitch (relink off, or no fish alone)", name)
+        return {"recording": name, "tracklets": 0}
+    df, out = decisions
     lab = pd.Series(st.tracklet_labels(df), index=df["_row"].to_numpy())
     real = ~df["_fill"].to_numpy(bool)  # (interpolated rows take no truth fish's match)
     truth = pd.Series(-1, index=df["_row"].to_numpy())
@@ -112,7 +127,7 @@ def score(exp: Path, tracker_seed: int, params: dict) -> dict:
     gap = gap[gap["id"].isin(chain_fish.index)]
     gap_wrong = gap["id"].map(chain_fish).to_numpy() != gap["t"].to_numpy()
     return {
-        "recording": exp.name,
+        "recording": name,
         "tracklets": int(len(fish_of)),
         "purity": purity,
         "links": int(judged.sum()),
@@ -123,14 +138,56 @@ def score(exp: Path, tracker_seed: int, params: dict) -> dict:
     }
 
 
+def score(exp: Path, tracker_seed: int, params: dict) -> dict:
+    """One recording of the stereo_sets cache: true cameras, its cached 2D tracks."""
+    from zf3d.io.calibration import read_calibration
+
+    group = read_calibration(exp / "gt" / "cameras.yaml")
+    tracks = {v: pd.read_csv(exp / f"tracks2d_seed{tracker_seed}" / f"{v}.csv") for v in VIEWS}
+    gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
+    return judge(
+        exp.name, relink_decisions(group, tracks, int(gt["id"].nunique()), FPS, params), gt
+    )
+
+
+def score_zef(seq: Path, tmp: Path, seed: int, params: dict) -> dict:
+    """One 3D-ZeF sequence from detections degraded as in ``zef_degraded.py`` (``seed``)."""
+    from zef_degraded import degrade
+
+    from zf3d.io.calibration import read_calibration
+    from zf3d.io.zef import import_sequence
+    from zf3d.track2d import unlinked_detections
+
+    exp = tmp / seq.name
+    if not (exp / "calibration.yaml").is_file():
+        import_sequence(seq, exp)
+    group = read_calibration(exp / "calibration.yaml")
+    gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
+    rng = np.random.default_rng(seed)
+    tracks = {
+        v: unlinked_detections(
+            degrade(pd.read_csv(exp / "detections" / f"{v}.csv"), rng, *ZEF_DEGRADATION)
+        )
+        for v in group.names
+    }
+    decisions = relink_decisions(group, tracks, int(gt["id"].nunique()), ZEF_FPS, params)
+    return judge(f"3D-ZeF {seq.name}, degradation seed {seed}", decisions, gt)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default=str(REPO / "results" / "stereo_sets"))
     ap.add_argument("--sets", default="stereo*", help="glob of recording folders in the cache")
     ap.add_argument("--tracker-seed", type=int, default=0)
     ap.add_argument("--params", default="{}", help="fuse3d section (JSON)")
+    ap.add_argument(
+        "--zef-seeds",
+        help="instead: the 3D-ZeF sequences from degraded detections, these degradation "
+        "seeds (e.g. 0,1,2)",
+    )
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
+    sys.path.insert(0, str(REPO / "benchmarks"))
     os.environ.setdefault("TQDM_DISABLE", "1")
     logging.disable(logging.INFO)
     try:
@@ -139,6 +196,23 @@ def main() -> None:
         raise SystemExit(
             f"--params: not JSON ({exc}); e.g. --params '{{\"appearance\": false}}'"
         ) from None
+    if a.zef_seeds is not None:
+        if not ZEF.is_dir():
+            raise SystemExit(f"{ZEF} is absent")
+        try:
+            seeds = [int(x) for x in a.zef_seeds.split(",")]
+        except ValueError:
+            raise SystemExit(f"--zef-seeds {a.zef_seeds!r}: integers separated by commas") from None
+        seqs = sorted(p for p in ZEF.iterdir() if (p / "gt.txt").is_file())
+        with tempfile.TemporaryDirectory() as tmp:
+            res = [score_zef(q, Path(tmp), k, params) for q in seqs for k in seeds]
+        command = f"--zef-seeds {a.zef_seeds}"
+    else:
+        res, command = _stereo_sets(a, params), f"--sets '{a.sets}' --tracker-seed {a.tracker_seed}"
+    _print_table(res, command, params)
+
+
+def _stereo_sets(a, params: dict) -> list[dict]:
     exps = sorted(
         e
         for e in Path(a.cache).glob(a.sets)
@@ -149,10 +223,13 @@ def main() -> None:
             f"{a.cache}: no recording {a.sets!r} with 2D tracks of tracker seed {a.tracker_seed}; "
             "make them with benchmarks/stereo_sets.py first"
         )
-    res = [score(e, a.tracker_seed, params) for e in exps]
+    return [score(e, a.tracker_seed, params) for e in exps]
+
+
+def _print_table(res: list[dict], command: str, params: dict) -> None:
     print(
-        f"relink's links against the truth, `python benchmarks/relink_links.py --sets "
-        f"'{a.sets}' --tracker-seed {a.tracker_seed} --params '{json.dumps(params)}'`\n"
+        f"relink's links against the truth, `python benchmarks/relink_links.py {command} "
+        f"--params '{json.dumps(params)}'`\n"
     )
     print(
         "| recording | tracklets | purity | links | wrong links "
