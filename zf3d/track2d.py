@@ -109,6 +109,8 @@ CLAIM_BONUS = 1.0  # score of a fish-sized blob being claimed by some fish (a bl
 CLAIM_REACH = 2.0  # ... for the fish within this many proximity gates of it
 CLAIM_MIN_AREA = 0.5  # ... if it has at least this fraction of a single fish's area
 LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above an extra slot
+FAR_PARTICLES = 50  # particles scored for a fish alone and far from the others (of 500)
+FAR_REACH = 0.6  # ... far: centres more than this many times the two fish's lengths apart
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
 MAX_STEP_GAIN = 1.5  # L_t is clipped to [0, MAX_STEP_GAIN * max(last three steps)]
@@ -992,6 +994,15 @@ class ParticleTracker:
         the median of the recent frames' isolated-fish areas."""
         return self.single["area"] if self.single else float(np.median(self._areas))
 
+    def _far_alone(self, pred: np.ndarray) -> np.ndarray:
+        """Fish alone in their blobs last frame, not coasting, whose predicted centre
+        (``pred``, (n, 2) px) is farther from every other fish's than
+        :data:`FAR_REACH` times their two lengths: (n,) bool."""
+        d = np.linalg.norm(pred[:, None, :] - pred[None, :, :], axis=-1)
+        reach = FAR_REACH * (self.a[:, None] + self.a[None, :])
+        np.fill_diagonal(d, np.inf)
+        return (self.prev_n_in == 1) & (self.coast_count == 0) & (d > reach).all(axis=1)
+
     def _capacity(self, areas: np.ndarray) -> np.ndarray:
         by_area = np.maximum(1, np.floor(areas / self.area_ref + 0.3)).astype(np.int64)
         # The number of fish is known: every fish is in some blob, so the blobs share all
@@ -1129,13 +1140,37 @@ class ParticleTracker:
         np.clip(self.pos, 0.0, [w - 1.0, h - 1.0], out=self.pos)
 
         # ---- score particles against blobs, assign fish to blobs
-        plab, on_label = ellipse_labels(
-            self.pos, self.a, self.b, self.delta, self.unit, labels, n_labels=K + 1
-        )
+        # A fish alone in its blob, far from every other fish, cannot share a blob now: its
+        # particles only say which blob is its (its estimate is that blob's, and they
+        # restart from it), and FAR_PARTICLES of them say it as well.
+        pred = self.pos.mean(axis=1)
+        P, m = self.n_part, min(FAR_PARTICLES, self.n_part)
+        far = self._far_alone(pred) if m < P else np.zeros(n, bool)
+        near = ~far
+        plab = np.zeros((n, P, len(self.unit)), np.int32)
+        on_label = np.zeros((n, K + 1))
+        w = np.zeros((n, P))
+
+        def score(rows, n_use):
+            lab, cnt = ellipse_labels(
+                self.pos[rows, :n_use],
+                self.a[rows],
+                self.b[rows],
+                self.delta[rows, :n_use],
+                self.unit,
+                labels,
+                n_labels=K + 1,
+            )
+            plab[rows, :n_use] = lab
+            on_label[rows] = cnt * (P / n_use)  # as a count over all P particles
+
+        if near.any():
+            score(near, P)
+        if far.any():
+            score(far, m)
         assigned = np.full(n, -1, dtype=np.int64)
         if K:
-            S = blob_scores(on_label, plab.shape[1] * plab.shape[2])
-            pred = self.pos.mean(axis=1)
+            S = blob_scores(on_label, P * len(self.unit))
             gate = np.maximum(self.a, 4.0) * (1.5 + 0.5 * np.minimum(self.coast_count, 10))
             d2 = ((pred[:, None, :] - bxy[None]) ** 2).sum(-1)
             prox = PROXIMITY_BONUS * np.exp(-0.5 * d2 / gate[:, None] ** 2) - PROXIMITY_OFFSET
@@ -1157,7 +1192,15 @@ class ParticleTracker:
         # ---- several fish in one blob: joint likelihood (soft exclusion of the other fish)
         fish_label = assigned + 1
         merged_blobs = np.flatnonzero(counts > 1) if K else np.zeros(0, dtype=np.int64)
-        w = weigh(plab, fish_label)
+        rescore = far & (n_in_blob > 1)  # (a lost fish came to it): all its particles count
+        if rescore.any():
+            score(rescore, P)
+            far &= ~rescore
+        near = ~far
+        if near.any():
+            w[near] = weigh(plab[near], fish_label[near])
+        if far.any():
+            w[far, :m] = weigh(plab[far, :m], fish_label[far])
         coasting = w.sum(axis=1) <= 0
         isolated = n_in_blob == 1
         w = np.where(coasting[:, None], 1.0, w) + 1e-12

@@ -386,6 +386,47 @@ def test_detection_ahead_in_a_thread_leaves_the_tracks_unchanged(monkeypatch):
     assert ahead == [], "split_blobs reads the filter's area estimate: no detection ahead"
 
 
+def test_fish_alone_and_far_score_a_subset_of_their_particles(monkeypatch):
+    """A fish alone in its blob and far from the others is scored on FAR_PARTICLES of its
+    particles (it restarts from its blob either way); fish that meet are scored on all.
+    The crossing video's tracks do not change."""
+    import zf3d.track2d as t2d
+
+    frames, _, _ = _synthetic_video()
+    far_counts = []
+    far_alone = t2d.ParticleTracker._far_alone
+
+    def spy(self, pred):
+        far = far_alone(self, pred)
+        far_counts.append(int(far.sum()))
+        return far
+
+    monkeypatch.setattr(t2d.ParticleTracker, "_far_alone", spy)
+    monkeypatch.setattr(t2d, "FAR_PARTICLES", 15)
+    subset = track(frames, 3, {"particles": 150}, np.random.default_rng(0))
+    counts = np.asarray(far_counts)
+    assert (counts > 0).mean() > 0.3 and (counts < 3).any()  # some far, not always all
+    monkeypatch.setattr(t2d, "FAR_PARTICLES", 150)  # every fish on all its particles
+    full = track(frames, 3, {"particles": 150}, np.random.default_rng(0))
+    pd.testing.assert_frame_equal(subset, full)
+
+
+def test_far_alone_needs_distance_a_blob_of_its_own_and_no_coasting():
+    from zf3d.track2d import ParticleTracker
+
+    pt = ParticleTracker(3, {}, np.random.default_rng(0))
+    pt.a = np.array([40.0, 40.0, 40.0])
+    pt.prev_n_in = np.array([1, 1, 1])
+    pt.coast_count = np.zeros(3, np.int64)
+    pred = np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 40.0]])  # 2 and 3 are 40 px apart
+    assert pt._far_alone(pred).tolist() == [True, False, False]
+    pt.prev_n_in = np.array([2, 1, 1])
+    assert not pt._far_alone(pred)[0]
+    pt.prev_n_in[:] = 1
+    pt.coast_count[0] = 1
+    assert not pt._far_alone(pred)[0]
+
+
 def test_a_fish_that_swims_out_of_the_image_coasts_inside_it():
     """A fish swims out over the right edge at 5 px/frame: it coasts, and its estimate
     (every particle) stays in the image instead of running on with its velocity."""
