@@ -109,7 +109,8 @@ CLAIM_BONUS = 1.0  # score of a fish-sized blob being claimed by some fish (a bl
 CLAIM_REACH = 2.0  # ... for the fish within this many proximity gates of it
 CLAIM_MIN_AREA = 0.5  # ... if it has at least this fraction of a single fish's area
 LOST_COAST_SCORE = -0.05  # coasting value: below a free slot of any blob, above an extra slot
-FAR_PARTICLES = 50  # particles scored for a fish alone and far from the others (of 500)
+# particles scored for a fish alone and far from the others (same tracks; fish100 ~10 % faster)
+FAR_PARTICLES = 50
 FAR_REACH = 0.6  # ... far: centres more than this many times the two fish's lengths apart
 JITTER_PX = 0.5  # isotropic jitter added to every particle, px (keeps diversity at rest)
 HEAD_MIN_STEP_PX = 0.5  # below this step per frame the head keeps its previous direction
