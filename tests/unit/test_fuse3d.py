@@ -415,17 +415,22 @@ def test_body_lengths_from_the_steadiest_view(stereo_group, water):
     assert view is None and np.isnan(lengths).all()
 
 
+def _one_id_at(out: pd.DataFrame, path: np.ndarray, frames) -> bool:
+    """The rows of ``out`` nearest (in y) to ``path`` (n_frames, 3) at ``frames`` share one id."""
+    ids = []
+    for f in frames:
+        rows = out[out.frame == f]
+        ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - path[f, 1]))]["id"]))
+    return len(set(ids)) == 1
+
+
 def test_relink_tells_parallel_fish_apart_by_their_body_lengths(stereo_group):
     from zf3d.fuse3d import relink
 
     linked, tracks, paths = _parallel_pair(stereo_group)
 
     def same_fish_early_and_late(out):
-        ids = []
-        for f in (10, 70):
-            rows = out[out.frame == f]
-            ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - paths[0][f, 1]))]["id"]))
-        return ids[0] == ids[1]
+        return _one_id_at(out, paths[0], (10, 70))
 
     # the motion cannot tell the two continuations apart: the linker's swap stands
     assert not same_fish_early_and_late(relink(linked, tracks))
@@ -459,11 +464,8 @@ def test_relink_does_not_cut_an_interaction_at_a_run_without_lengths(stereo_grou
     front.loc[front["frame"].between(36, 43), "n_in_blob"] = 1
     tracks = {**tracks, "front": front}
     out = relink(linked, tracks, cameras=stereo_group)
-    ids = []
-    for f in (10, 70):
-        rows = out[out.frame == f]
-        ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - paths[0][f, 1]))]["id"]))
-    assert ids[0] == ids[1]  # the lengths before and after the merge still decide
+    # the lengths before and after the merge still decide
+    assert _one_id_at(out, paths[0], (10, 70))
 
 
 def test_runs_without_finds_the_runs_that_have_none():
@@ -531,11 +533,7 @@ def test_relink_gives_no_bonus_to_the_linkers_own_links_without_2d_identities():
     tracks = {v: g.drop(columns="view") for v, g in t2.groupby("view")}
 
     def same_fish_before_and_after(out):
-        ids = []
-        for f in (10, 70):
-            rows = out[out.frame == f]
-            ids.append(int(rows.iloc[np.argmin(np.abs(rows.y - paths[0][f, 1]))]["id"]))
-        return ids[0] == ids[1]
+        return _one_id_at(out, paths[0], (10, 70))
 
     # with 2D identities the linker followed them through the interaction: its links stand
     assert not same_fish_before_and_after(relink(linked, tracks))
