@@ -90,7 +90,7 @@ RELINK_GAP_ROW_MM = 30.0
 RELINK_TRIM_FRAMES = 3  # relink: frames at each end of a run alone that do not count as alone
 # ... the same for unlinked candidates, whose runs alone start 10 mm from the other fish
 # already (3D-ZeF degraded, 2 sequences x 3 degradation seeds: wrong links 66 -> 46 of
-# 1089 -> 717; 2 / 3 frames: 56 / 62)
+# 1089 -> 717, 2 / 3 frames: 56 / 62; sequence 01's mean IDF1 0.587 -> 0.750)
 RELINK_TRIM_FRAMES_UNLINKED = 1
 LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judged
 LENGTH_DIR_S = 0.1  # body_lengths: the body's direction from the motion over +- this, s
@@ -924,7 +924,7 @@ def relink(
     re-decided, by the motion and the lengths (wrong links on the 10-fish, 1800-frame
     recording, tracker seeds 0-2: 17 / 12 / 13 -> 11 / 10 / 8). Without a 2D identity
     in any view (external detections) the linker's own links get no bonus: they carry no
-    evidence (3D-ZeF degraded, sequence 01, 3 degradation seeds: IDF1 0.597 -> 0.761).
+    evidence (3D-ZeF degraded, sequence 01, 3 degradation seeds: IDF1 0.597 -> 0.750).
 
     Parameters
     ----------
@@ -1006,7 +1006,8 @@ def relink(
     # link3d's positions are Kalman-filtered: no position noise in their velocities.
     # Lengths in mm (no depth ambiguity) say who is who after a shoal's merge too, where
     # the motion alone does not: with them no merge is too large to re-decide.
-    if len(unlinked) == len(tracks) and "shared" in df:
+    identities = [v for v, t in tracks.items() if len(t) and (t["id"] >= 0).all()]
+    if not identities and "shared" in df:
         # Without a 2D identity in any view, link3d's own link through an interaction in
         # which its track shared a detection with another is its Kalman filter's pick of
         # two equal points, no evidence: it gets no bonus over the motion.

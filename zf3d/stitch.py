@@ -184,23 +184,23 @@ def _tracklet_table(df: pd.DataFrame, lab: np.ndarray, dims=DIMS) -> pd.DataFram
     return tab
 
 
-def gap_group(df: pd.DataFrame, lab: np.ndarray, column: str = "n_in_blob") -> pd.Series:
-    """Largest blob a fish shared in the gap after each of its tracklets.
+def gap_group(df: pd.DataFrame, lab: np.ndarray, values: np.ndarray | None = None) -> pd.Series:
+    """Largest blob a fish shared (or largest of ``values``) in the gap after each tracklet.
 
     Parameters
     ----------
     df : DataFrame
-        ``frame, id`` and ``column``; any row order.
+        ``frame, id``, and ``n_in_blob`` unless ``values`` is given; any row order.
     lab : ndarray, shape (len(df),)
         From :func:`tracklet_labels`.
-    column : str
-        The integer column to take the largest of (``n_in_blob``: the blob size).
+    values : ndarray of int, shape (len(df),), optional
+        Per row, in ``df``'s order; default ``df["n_in_blob"]``.
 
     Returns
     -------
     Series of int, indexed by tracklet
-        The largest ``column`` of the id's rows between the tracklet's end and the id's
-        next tracklet (0: no such rows, e.g. after the id's last tracklet).
+        The largest value of the id's rows between the tracklet's end and the id's next
+        tracklet (0: no such rows, e.g. after the id's last tracklet).
     """
     order = np.lexsort((df["frame"].to_numpy(), df["id"].to_numpy()))
     lab_s = lab[order]
@@ -210,7 +210,8 @@ def gap_group(df: pd.DataFrame, lab: np.ndarray, column: str = "n_in_blob") -> p
     gap = (lab_s < 0) & ~np.isnan(seen)
     out = pd.Series(0, index=np.arange(lab.max(initial=-1) + 1), dtype=np.int64)
     if gap.any():
-        nib = pd.Series(df[column].to_numpy()[order][gap])
+        vals = df["n_in_blob"].to_numpy() if values is None else np.asarray(values)
+        nib = pd.Series(vals[order][gap])
         g = nib.groupby(seen[gap].astype(np.int64)).max()
         out.loc[g.index] = g.to_numpy()
     return out
@@ -503,9 +504,9 @@ def stitch(
     df : DataFrame
         Output of :func:`zf3d.track2d.track`: ``frame, id, x, y, major, minor, angle,
         n_in_blob, coasting``, one row per fish and frame. Optionally ``id_guessed``
-        (bool): rows where the table's id is a guess (e.g. one detection standing for
-        several fish); the filter's own link across a gap holding such a row of its id
-        gets no ``pf_bonus``.
+        (plain bool, no missing values): rows where the table's id is a guess (e.g. one
+        detection standing for several fish); the filter's own link across a gap holding
+        such a row of its id gets no ``pf_bonus``.
     params : dict, optional
         ``enabled`` (bool), ``max_gap_frames`` (int, frames), ``pf_bonus`` (nats),
         ``max_group`` (fish); see :data:`DEFAULTS`.
@@ -561,8 +562,8 @@ def stitch(
             locked = gap_group(df, lab).loc[ends.index].to_numpy() > p["max_group"]
         bonus = np.full(len(ends), float(p["pf_bonus"]))
         if "id_guessed" in df:  # the filter's id was a guess in the gap: no evidence
-            guessed = df.assign(_g=df["id_guessed"].to_numpy(bool).astype(np.int64))
-            bonus[gap_group(guessed, lab, "_g").loc[ends.index].to_numpy() > 0] = 0.0
+            guessed = df["id_guessed"].to_numpy(bool).astype(np.int64)
+            bonus[gap_group(df, lab, guessed).loc[ends.index].to_numpy() > 0] = 0.0
         cost = link_costs(
             ends,
             starts,

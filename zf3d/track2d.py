@@ -1141,18 +1141,18 @@ class ParticleTracker:
         np.clip(self.pos, 0.0, [w - 1.0, h - 1.0], out=self.pos)
 
         # ---- score particles against blobs, assign fish to blobs
-        # A fish alone in its blob, far from every other fish, cannot share a blob now: its
-        # particles only say which blob is its (its estimate is that blob's, and they
-        # restart from it), and FAR_PARTICLES of them say it as well.
+        # A fish alone in its blob, far from every other fish, cannot share a blob now:
+        # its particles only say which blob is its (then its estimate is that blob's, or
+        # with detected points its particles' posterior over all of them), and the first
+        # FAR_PARTICLES of them (a random subset: predict's draws are independent) say it
+        # as well. The assignment is not bound to be the same as with all particles; on
+        # the benchmark videos it is (a strided subset changed fish100's tracks).
         pred = self.pos.mean(axis=1)
         P, m = self.n_part, min(FAR_PARTICLES, self.n_part)
         far = self._far_alone(pred) if m < P else np.zeros(n, bool)
-        near = ~far
-        plab = np.zeros((n, P, len(self.unit)), np.int32)
-        on_label = np.zeros((n, K + 1))
-        w = np.zeros((n, P))
 
         def score(rows, n_use):
+            """Label and count the points of the first ``n_use`` particles of fish ``rows``."""
             lab, cnt = ellipse_labels(
                 self.pos[rows, :n_use],
                 self.a[rows],
@@ -1165,10 +1165,15 @@ class ParticleTracker:
             plab[rows, :n_use] = lab
             on_label[rows] = cnt * (P / n_use)  # as a count over all P particles
 
-        if near.any():
-            score(near, P)
         if far.any():
+            plab = np.zeros((n, P, len(self.unit)), np.int32)
+            on_label = np.zeros((n, K + 1))
+            score(~far, P)
             score(far, m)
+        else:
+            plab, on_label = ellipse_labels(
+                self.pos, self.a, self.b, self.delta, self.unit, labels, n_labels=K + 1
+            )
         assigned = np.full(n, -1, dtype=np.int64)
         if K:
             S = blob_scores(on_label, P * len(self.unit))
@@ -1193,15 +1198,18 @@ class ParticleTracker:
         # ---- several fish in one blob: joint likelihood (soft exclusion of the other fish)
         fish_label = assigned + 1
         merged_blobs = np.flatnonzero(counts > 1) if K else np.zeros(0, dtype=np.int64)
-        rescore = far & (n_in_blob > 1)  # (a lost fish came to it): all its particles count
-        if rescore.any():
-            score(rescore, P)
-            far &= ~rescore
-        near = ~far
-        if near.any():
-            w[near] = weigh(plab[near], fish_label[near])
         if far.any():
+            rescore = far & (n_in_blob > 1)  # (a lost fish joined it): all particles count
+            if rescore.any():
+                score(rescore, P)
+                far &= ~rescore
+            # Unscored particles weigh 0. A far fish is now alone (it restarts from its
+            # blob or, with points, is weighed again), or coasting (uniform weights below).
+            w = np.zeros((n, P))
+            w[~far] = weigh(plab[~far], fish_label[~far])
             w[far, :m] = weigh(plab[far, :m], fish_label[far])
+        else:
+            w = weigh(plab, fish_label)
         coasting = w.sum(axis=1) <= 0
         isolated = n_in_blob == 1
         w = np.where(coasting[:, None], 1.0, w) + 1e-12

@@ -156,6 +156,26 @@ def test_after_a_merge_of_more_than_max_group_fish_the_filters_links_stand():
             assert _id_at(out, 5, truth[5, i]) == _id_at(out, 25, truth[25, i])
 
 
+def test_no_bonus_for_the_filters_own_link_across_a_guessed_gap():
+    from zf3d.stitch import gap_group
+
+    df, truth = _crossing(swap=True)
+    lab = tracklet_labels(df)
+    in_gap = (lab < 0).astype(np.int64)
+    assert sorted(gap_group(df, lab, in_gap).tolist()) == [0, 0, 1, 1]
+    big = {"pf_bonus": 1e3}  # the filter's own links win over any motion
+    kept = stitch(df, big)
+    assert _id_at(kept, 5, truth[5, 0]) != _id_at(kept, 25, truth[25, 0])
+    # its ids were guesses inside the merge: no bonus there, the motion undoes the swap
+    out = stitch(df.assign(id_guessed=lab < 0), big)
+    for i in range(2):
+        assert _id_at(out, 5, truth[5, i]) == _id_at(out, 25, truth[25, i])
+    # a guess outside the gaps (the first frame) leaves the bonus
+    kept = stitch(df.assign(id_guessed=df["frame"].to_numpy() == 0), big)
+    assert _id_at(kept, 5, truth[5, 0]) != _id_at(kept, 25, truth[25, 0])
+    assert "id_guessed" in out  # (the column is the caller's: it stays)
+
+
 def test_a_velocity_from_one_step_is_trusted_less_than_one_from_three():
     from zf3d.stitch import VELOCITY_FRAMES, velocity_sigma
 

@@ -409,6 +409,21 @@ def test_fish_alone_and_far_score_a_subset_of_their_particles(monkeypatch):
     monkeypatch.setattr(t2d, "FAR_PARTICLES", 150)  # every fish on all its particles
     full = track(frames, 3, {"particles": 150}, np.random.default_rng(0))
     pd.testing.assert_frame_equal(subset, full)
+    # detected points: a fish alone on its point is weighed over all its particles again
+    gt = _fish_positions(60)
+    rng = np.random.default_rng(1)
+    det = pd.DataFrame(
+        [(f, x + rng.normal(0, 0.5), y + rng.normal(0, 0.5)) for f in range(60) for x, y in gt[f]],
+        columns=["frame", "x", "y"],
+    )
+    far_counts.clear()
+    p = {"detection_size_px": 10.0, "particles": 150}
+    full = t2d.track_detections(det, 3, p, shape=(220, 320))
+    assert not any(far_counts)
+    monkeypatch.setattr(t2d, "FAR_PARTICLES", 15)
+    subset = t2d.track_detections(det, 3, p, shape=(220, 320))
+    assert sum(far_counts) > 0
+    pd.testing.assert_frame_equal(subset, full)
 
 
 def test_far_alone_needs_distance_a_blob_of_its_own_and_no_coasting():
