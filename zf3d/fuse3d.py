@@ -1003,15 +1003,15 @@ def relink(
             alone &= ~_runs_without(df, alone, np.isfinite(lengths))
             df["n_in_blob"] = np.where(alone, 1, group)
     df = df.assign(_row=np.arange(len(df)))
-    # link3d's positions are Kalman-filtered: no position noise in their velocities.
-    # Lengths in mm (no depth ambiguity) say who is who after a shoal's merge too, where
-    # the motion alone does not: with them no merge is too large to re-decide.
     identities = [v for v, t in tracks.items() if len(t) and (t["id"] >= 0).all()]
     if not identities and "shared" in df:
         # Without a 2D identity in any view, link3d's own link through an interaction in
         # which its track shared a detection with another is its Kalman filter's pick of
         # two equal points, no evidence: it gets no bonus over the motion.
         df["id_guessed"] = df["shared"].fillna(False).to_numpy(bool)
+    # link3d's positions are Kalman-filtered: no position noise in their velocities.
+    # Lengths in mm (no depth ambiguity) say who is who after a shoal's merge too, where
+    # the motion alone does not: with them no merge is too large to re-decide.
     out = stitch(
         df,
         {"max_group": 0} if "major" in df else None,
