@@ -983,11 +983,12 @@ def relink(
         alone_2d |= n_v == 1
         group = np.fmin(group, np.where(n_v >= 1, n_v, np.inf))
     # The first and last frames of a fish's run alone are not used for the links: there
-    # the Kalman-filtered 3D point still lags behind, or is pulled towards, the other fish
-    # of the interaction (its tracklet ends' positions and velocities mislead the motion
-    # costs; RELINK_TRIM_FRAMES 3, the stereo A/B sets: 5 fish IDF1 0.887 -> 0.928, 10 fish
-    # 0.716 -> 0.762, the demo's 3 seeds 0.908 -> 0.984). Detections without 2D identity are
-    # alone only 10 mm from every other fish already: one frame is trimmed there (above).
+    # the 3D point, triangulated from 2D estimates that still lag behind or are pulled
+    # towards the other fish of the interaction, gives tracklet ends whose positions and
+    # velocities mislead the motion costs (RELINK_TRIM_FRAMES 3, the stereo A/B sets:
+    # 5 fish IDF1 0.887 -> 0.928, 10 fish 0.716 -> 0.762, the demo's 3 seeds 0.908 ->
+    # 0.984). Detections without 2D identity are alone only 10 mm from every other fish
+    # already: one frame is trimmed there (above).
     alone |= _trim_runs(linked, alone_2d, RELINK_TRIM_FRAMES)
     if not alone.any():
         return linked.drop(columns="_fill")
@@ -1009,7 +1010,8 @@ def relink(
         # which its track shared a detection with another is its Kalman filter's pick of
         # two equal points, no evidence: it gets no bonus over the motion.
         df["id_guessed"] = df["shared"].fillna(False).to_numpy(bool)
-    # link3d's positions are Kalman-filtered: no position noise in their velocities.
+    # link3d's points are triangulated measurements, yet a position noise in the tracklet
+    # ends' velocities cost the demo's relink its right changes (stitch's ``filtered``).
     # Lengths in mm (no depth ambiguity) say who is who after a shoal's merge too, where
     # the motion alone does not: with them no merge is too large to re-decide.
     out = stitch(

@@ -518,10 +518,12 @@ def stitch(
         error. With False (3D tracks, which coast), gap rows go to the chains by distance
         alone and rows no chain can take are dropped.
     filtered : bool
-        The positions are filtered estimates (3D tracks from :func:`zf3d.fuse3d.link3d`'s
-        Kalman filter), not per-frame measurements: their errors are correlated from
-        frame to frame, so a tracklet end's velocity has no position-noise term
-        (:func:`velocity_sigma` with ``sigma_p`` 0).
+        No position-noise term in a tracklet end's velocity (:func:`velocity_sigma` with
+        ``sigma_p`` 0) and no undoing of one-frame exchanges. For 3D tracks from
+        :func:`zf3d.fuse3d.link3d`: its points are triangulated measurements, not the
+        Kalman filter's estimates, but with the term the demo's relink lost its two right
+        changes (tracker seed 0, 3D IDF1 0.905 -> 0.832), and on degraded 3D-ZeF a noise
+        of 0.5-2 mm changed the wrong links by at most 2 of 46.
     length_noise : tuple of float, optional
         The length term's noise model (:func:`link_costs`), in the units of ``major``.
     max_gap_distance : float
@@ -542,7 +544,7 @@ def stitch(
     if lab.max(initial=-1) < 0:
         return df
     stats = motion_statistics(df, lab, dims)
-    if not filtered:  # (filtered 3D positions do not jump for one frame)
+    if not filtered:
         df, n_flicker = undo_flickers(df, stats["sigma_a"], dims)
         if n_flicker:
             log.info("stitch: %d one-frame exchanges of two fish undone", n_flicker)
