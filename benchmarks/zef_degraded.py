@@ -34,9 +34,16 @@ REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "3dzef"
 
 
-def degrade(det: pd.DataFrame, rng, noise: float, drop: float, merge_px: float) -> pd.DataFrame:
-    """Noisy, thinned, merged copy of one view's detections (see the module docstring)."""
+def degrade(
+    det: pd.DataFrame, rng, noise: float, drop: float, merge_px: float, return_merged=False
+):
+    """Noisy, thinned, merged copy of one view's detections (see the module docstring).
+
+    With ``return_merged`` also a boolean Series on ``det``'s index: the detection was
+    merged with another (before the drop).
+    """
     det = det.copy()
+    merged = pd.Series(False, index=det.index)
     det[["x", "y"]] += rng.normal(0.0, noise, (len(det), 2)) if noise > 0 else 0.0
     if merge_px > 0:
         rows = []
@@ -50,6 +57,8 @@ def degrade(det: pd.DataFrame, rng, noise: float, drop: float, merge_px: float) 
                     continue
                 near = ~taken & (np.linalg.norm(xy - xy[i], axis=1) < merge_px)
                 taken |= near
+                if near.sum() > 1:
+                    merged[occ.index[near]] = True
                 row = occ.iloc[i].copy()
                 row[["x", "y"]] = xy[near].mean(axis=0)
                 rows.append(row)
@@ -57,7 +66,74 @@ def degrade(det: pd.DataFrame, rng, noise: float, drop: float, merge_px: float) 
         det = pd.DataFrame(rows).sort_values("frame", kind="stable").reset_index(drop=True)
     if drop > 0:
         det = det[rng.random(len(det)) >= drop].reset_index(drop=True)
-    return det
+    return (det, merged) if return_merged else det
+
+
+def _fish_of_detections(det: pd.DataFrame, gt2d: pd.DataFrame) -> np.ndarray:
+    """The truth fish of each (undegraded) detection: the same head point in its frame."""
+    from scipy.optimize import linear_sum_assignment
+
+    out = np.full(len(det), -1)
+    at = {f: g for f, g in gt2d.groupby("frame")}
+    for f, d in det.reset_index(drop=True).groupby("frame"):
+        g = at.get(f)
+        if g is None:
+            continue
+        dist = np.linalg.norm(
+            d[["x", "y"]].to_numpy()[:, None] - g[["x", "y"]].to_numpy()[None], axis=-1
+        )
+        r, c = linear_sum_assignment(dist)
+        out[d.index.to_numpy()[r]] = g["id"].to_numpy()[c]
+    return out
+
+
+def miss_breakdown(res: pd.DataFrame, gt: pd.DataFrame, merged: dict, threshold: float) -> list:
+    """Where the 3D errors are: truth fish-frames by the views in which the fish was merged.
+
+    Each frame's truth points are matched to the output points by a Hungarian assignment on
+    the 3D distance (no identities); a truth point with no match within ``threshold`` (mm)
+    is a miss. ``merged``: view -> set of (frame, fish) merged in that view.
+
+    Returns
+    -------
+    list of tuple
+        ``(category, fish-frames, misses, median error mm, 90th percentile mm)``.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    err = np.full(len(gt), np.inf)
+    at = {f: g for f, g in res.groupby("frame")}
+    gt = gt.reset_index(drop=True)
+    for f, g in gt.groupby("frame"):
+        o = at.get(f)
+        if o is None:
+            continue
+        dist = np.linalg.norm(
+            g[["x", "y", "z"]].to_numpy()[:, None] - o[["x", "y", "z"]].to_numpy()[None], axis=-1
+        )
+        r, c = linear_sum_assignment(dist)
+        err[g.index.to_numpy()[r]] = dist[r, c]
+    keys = list(zip(gt["frame"], gt["id"], strict=True))
+    views = sorted(merged)
+    flags = np.array([[k in merged[v] for v in views] for k in keys]).reshape(len(gt), len(views))
+    cats = {"in no view": ~flags.any(axis=1)}
+    for j, v in enumerate(views):
+        cats[f"{v} only"] = flags[:, j] & (flags.sum(axis=1) == 1)
+    cats["every view"] = flags.all(axis=1)
+    out = []
+    for name, sel in cats.items():
+        e = err[sel]
+        fin = e[np.isfinite(e)]
+        out.append(
+            (
+                name,
+                int(sel.sum()),
+                int((e > threshold).sum()),
+                float(np.median(fin)) if fin.size else float("nan"),
+                float(np.percentile(fin, 90)) if fin.size else float("nan"),
+            )
+        )
+    return out
 
 
 def main() -> None:
@@ -70,6 +146,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--params", default="{}", help="fuse3d parameters, JSON")
     ap.add_argument("--sequences", nargs="*", help="only these (e.g. 02)")
+    ap.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="also tabulate the degraded runs' misses by the views in which the fish was merged",
+    )
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
     logging.disable(logging.INFO)
@@ -89,6 +170,7 @@ def main() -> None:
         "| sequence | detections | MOTA | IDF1 | ID switches | MOTP (mm) | MT | ML | s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    extra: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
         seqs = sorted(p for p in DATA.iterdir() if (p / "gt.txt").is_file())
         for seq in [p for p in seqs if not a.sequences or p.name in a.sequences]:
@@ -98,11 +180,17 @@ def main() -> None:
             n_fish = int(gt["id"].nunique())
             for label in ("clean", "degraded"):
                 rng = np.random.default_rng(a.seed)
-                tracks = {}
+                tracks, merged = {}, {}
                 for v in group.names:
                     det = pd.read_csv(exp / "detections" / f"{v}.csv")
                     if label == "degraded":
-                        det = degrade(det, rng, a.noise, a.drop, a.merge_px)
+                        det0 = det
+                        det, m = degrade(det, rng, a.noise, a.drop, a.merge_px, True)
+                        if a.breakdown:
+                            gt2d = pd.read_csv(exp / "gt" / "tracks2d" / f"{v}.csv")
+                            fish = _fish_of_detections(det0, gt2d)
+                            fr = det0["frame"].to_numpy()
+                            merged[v] = {(int(fr[i]), int(fish[i])) for i in np.flatnonzero(m)}
                     tracks[v] = unlinked_detections(det)
                 t0 = time.perf_counter()
                 res = fuse(group, tracks, n_fish, 60.0, json.loads(a.params))
@@ -113,6 +201,23 @@ def main() -> None:
                     f"| {m['motp']:.2f} | {m['mostly_tracked']} | {m['mostly_lost']} | {dt:.0f} |"
                 )
                 print(lines[-1], file=sys.stderr, flush=True)
+                if merged:
+                    for cat, n, miss, med, p90 in miss_breakdown(res, gt, merged, 5.0):
+                        extra.append(
+                            f"| {seq.name} | {cat} | {n} | {miss} | {med:.2f} | {p90:.2f} |"
+                        )
+    if extra:
+        lines += [
+            "",
+            "Where the degraded runs' misses are: truth fish-frames by the views in which "
+            "the fish's detection was merged with another (before the drop); a miss is a "
+            "truth point with no output point within 5 mm (per-frame Hungarian matching on "
+            "the 3D distance, identities aside).",
+            "",
+            "| sequence | merged in | fish-frames | misses | median error (mm) | 90 % (mm) |",
+            "|---|---|---|---|---|---|",
+            *extra,
+        ]
     print("\n".join(lines))
 
 
