@@ -73,3 +73,53 @@ def test_masked_source_zeroes_outside_the_arena_everywhere_it_reads(source):
         source.masked([[0, 0], [70, 0], [0, 10]])
     with pytest.raises(Zf3dError, match=">= 3 points"):
         source.masked([[0, 0], [10, 10]])
+
+
+def test_a_late_start_is_sought_and_gives_the_decoded_frames(source, monkeypatch):
+    import zf3d.io.video as video
+
+    monkeypatch.setattr(video, "SEEK_MIN_GAP", 10)
+    calls = []
+    real = video.seek_exact
+
+    def seek(cap, f):
+        img = real(cap, f)
+        calls.append((f, img is not None))
+        return img
+
+    monkeypatch.setattr(video, "seek_exact", seek)
+    assert [_index(f) for f in source.frames(60, 64)] == [60, 61, 62, 63]
+    assert [_index(f) for f in source.window(40, 90).frames(30, 32)] == [70, 71]
+    assert [_index(f) for f in source.frames(5, 7)] == [5, 6]  # near the start: decoded
+    # a folder of images needs no seek; a video is sought to file frames 60 and 70, and
+    # the timestamps confirm both
+    assert calls == ([] if source._files is not None else [(60, True), (70, True)])
+
+
+class _Capture:
+    """A capture whose timestamps disagree with the frame numbers (a broken index)."""
+
+    def get(self, prop):
+        return {cv2.CAP_PROP_FPS: 30.0, cv2.CAP_PROP_POS_MSEC: 1000.0}[prop]
+
+    def set(self, prop, value):
+        return True
+
+    def read(self):
+        return True, np.zeros((4, 4, 3), np.uint8)
+
+
+def test_a_seek_the_timestamps_do_not_confirm_is_refused(tmp_path, monkeypatch):
+    import zf3d.io.video as video
+
+    assert video.seek_exact(_Capture(), 30) is not None  # 1000 ms at 30 fps: frame 30
+    assert video.seek_exact(_Capture(), 31) is None
+    # refused: the source decodes from the first frame instead, and the frames are right
+    path = tmp_path / "v.avi"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 30, (64, 48))
+    for f in _numbered(40):
+        out.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    out.release()
+    monkeypatch.setattr(video, "SEEK_MIN_GAP", 10)
+    monkeypatch.setattr(video, "seek_exact", lambda cap, f: (cap.read(), None)[1])
+    assert [_index(f) for f in FrameSource(path).frames(25, 28)] == [25, 26, 27]

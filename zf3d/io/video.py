@@ -19,7 +19,7 @@ FPS_TOLERANCE = 0.001  # relative: container rates of one camera model agree clo
 HEADER_SLACK = 2  # frames a container header may overstate its video by (warning only)
 HEADER_SLACK_FRACTION = 0.001  # ... or this fraction of them, if more
 PREFETCH_FRAMES = 8  # frames decoded ahead in a thread (OpenCV releases the GIL)
-SEEK_MIN_GAP = 250  # sample(): seek rather than decode through gaps longer than this
+SEEK_MIN_GAP = 250  # sample(), frames(): seek rather than decode through gaps longer than this
 
 
 class FrameSource:
@@ -153,10 +153,12 @@ class FrameSource:
     def frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Yield frames ``start .. stop - 1`` in order as (height, width) uint8 arrays.
 
-        Videos are decoded from the first frame (frames before ``start`` are grabbed, not
-        converted): exact frame numbers whatever the codec's keyframes, at the price of
-        decoding, which is far faster than tracking. Decoding runs in a thread, a few
-        frames ahead (:func:`prefetch`).
+        A video is sought to ``start`` when that is more than :data:`SEEK_MIN_GAP` frames
+        in and the frame's timestamp confirms the frame number (constant frame rate;
+        :func:`seek_exact`); otherwise it is decoded from the first frame (frames before
+        ``start`` grabbed, not converted): exact frame numbers whatever the container. A
+        chunk late in a long video then starts at once instead of decoding all the frames
+        before it. Decoding runs in a thread, a few frames ahead (:func:`prefetch`).
         """
         return prefetch(self._frames(start, stop), PREFETCH_FRAMES)
 
@@ -175,18 +177,26 @@ class FrameSource:
             return
         cap = cv2.VideoCapture(str(self.path))
         try:
-            for i in range(start):
-                if not cap.grab():
-                    self._ended_early(i)
-                    return
+            first = None
+            if SEEK_MIN_GAP < start < stop:
+                first = seek_exact(cap, start)
+                if first is None:  # the refused seek may have moved the capture: reopen
+                    cap.release()
+                    cap = cv2.VideoCapture(str(self.path))
+            if first is not None:
+                yield self._mask(_grey(first))
+                start += 1
+            else:
+                for i in range(start):
+                    if not cap.grab():
+                        self._ended_early(i)
+                        return
             for i in range(start, stop):
                 ok, frame = cap.read()
                 if not ok:
                     self._ended_early(i)
                     return
-                yield self._mask(
-                    frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-                )
+                yield self._mask(_grey(frame))
         finally:
             cap.release()
 
@@ -230,13 +240,45 @@ class FrameSource:
                 if not ok:
                     break
                 pos += 1
-                grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-                out.append(self._mask(grey))
+                out.append(self._mask(_grey(frame)))
         finally:
             cap.release()
         if not out:
             raise Zf3dError(f"{self.path}: no frames could be decoded")
         return np.stack(out)
+
+
+def _grey(frame: np.ndarray) -> np.ndarray:
+    """A decoded frame as (height, width) uint8."""
+    return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+
+
+def seek_exact(cap, frame: int) -> np.ndarray | None:
+    """Seek ``cap`` to ``frame`` and read it, if its timestamp confirms the frame number.
+
+    Parameters
+    ----------
+    cap : cv2.VideoCapture
+        An open capture (any position).
+    frame : int
+        Frame number in the file (>= 0).
+
+    Returns
+    -------
+    ndarray or None
+        The frame as decoded (the capture then stands at ``frame + 1``), or None where the
+        seek failed or the decoded frame's timestamp times the frame rate is not ``frame``
+        (variable frame rate, a broken index): the caller decodes from the start instead.
+        (OpenCV's seeks were exact on the synthetic MP4s, fish100's MP4 and idtracker.ai's
+        AVI: every sought frame equal to the decoded one.)
+    """
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    if not fps > 0 or not cap.set(cv2.CAP_PROP_POS_FRAMES, frame):
+        return None
+    ok, img = cap.read()
+    if not ok or round(cap.get(cv2.CAP_PROP_POS_MSEC) * fps / 1000.0) != frame:
+        return None
+    return img
 
 
 def view_sources(exp) -> dict[str, FrameSource]:
