@@ -123,8 +123,8 @@ def main() -> None:
         for name, path, n in videos:
             dec = _run(DECODE, path)
             trk = _run(TRACK, path, n, "{}")
-            # two chunks in two processes (the second one starts too early in these
-            # short videos to seek: it decodes the frames before it too);
+            # two chunks in two processes (a chunk starting within SEEK_MIN_GAP frames of
+            # the start decodes the frames before it; a later one seeks);
             # an overlap of a fifth of the video, so these short videos do split in two
             half = -(-dec["frames"] // 2)
             chunked = {"chunk_frames": half, "chunk_overlap": dec["frames"] // 5, "workers": 2}
