@@ -18,7 +18,7 @@ Usage::
 
     python benchmarks/relink_links.py [--cache results/stereo_sets] [--sets stereo10_*]
         [--tracker-seed 0] [--params '{}']
-    python benchmarks/relink_links.py --zef-seeds 0,1,2 [--params '{}']
+    python benchmarks/relink_links.py --zef-seeds 0,1,2 [--params '{}'] [--list-wrong]
 """
 
 from __future__ import annotations
@@ -113,13 +113,23 @@ def judge(name: str, decisions: tuple | None, gt: pd.DataFrame) -> dict:
     fish_of = in_tl.groupby("lab")["t"].agg(_majority)
     purity = float((in_tl["t"].to_numpy() == fish_of.reindex(in_tl["lab"]).to_numpy()).mean())
     # links: consecutive tracklets of one output chain
-    chain = rows[rows["lab"] >= 0].groupby("lab").agg(id=("id", "first"), t0=("frame", "min"))
+    chain = (
+        rows[rows["lab"] >= 0]
+        .groupby("lab")
+        .agg(id=("id", "first"), t0=("frame", "min"), t1=("frame", "max"))
+    )
     chain = chain.sort_values(["id", "t0"])
     same_chain = chain["id"].to_numpy()[1:] == chain["id"].to_numpy()[:-1]
     fa = fish_of.reindex(chain.index[:-1]).to_numpy()
     fb = fish_of.reindex(chain.index[1:]).to_numpy()
     judged = same_chain & np.isfinite(fa) & np.isfinite(fb)
     wrong = judged & (fa != fb)
+    listed = [
+        f"{name}: id {int(chain['id'].iat[k])}, frames {chain['t0'].iat[k]}-{chain['t1'].iat[k]} "
+        f"(fish {int(fa[k])}) -> {chain['t0'].iat[k + 1]}-{chain['t1'].iat[k + 1]} "
+        f"(fish {int(fb[k])})"
+        for k in np.flatnonzero(wrong)
+    ]
     # rows in interactions: the chain's fish (the truth most of its tracklet rows match)
     # against the row's; rows of chains without such rows are not judged
     chain_fish = in_tl.groupby("id")["t"].agg(_majority)
@@ -135,6 +145,7 @@ def judge(name: str, decisions: tuple | None, gt: pd.DataFrame) -> dict:
         "rows": int(len(known)),
         "gap_rows": int(len(gap)),
         "gap_wrong": int(gap_wrong.sum()),
+        "wrong_links": listed,
     }
 
 
@@ -185,6 +196,11 @@ def main() -> None:
         help="instead: the 3D-ZeF sequences from degraded detections, these degradation "
         "seeds (e.g. 0,1,2)",
     )
+    ap.add_argument(
+        "--list-wrong",
+        action="store_true",
+        help="also list every wrong link (the two tracklets' frames and truth fish)",
+    )
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
     sys.path.insert(0, str(REPO / "benchmarks"))
@@ -210,6 +226,11 @@ def main() -> None:
     else:
         res, command = _stereo_sets(a, params), f"--sets '{a.sets}' --tracker-seed {a.tracker_seed}"
     _print_table(res, command, params)
+    if a.list_wrong:
+        print("\nWrong links (output id; the tracklet before and after; their truth fish):\n")
+        for r in res:
+            for line in r.get("wrong_links", []):
+                print(f"- {line}")
 
 
 def _stereo_sets(a, params: dict) -> list[dict]:
