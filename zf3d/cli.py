@@ -397,16 +397,18 @@ def cmd_fuse3d(a) -> None:
             "x,y,z": "mm",
             "vx,vy,vz": "mm/s",
             "sigma_mm": "mm",
+            "cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz": "mm^2",
             "reproj_px": "px",
-            "ray_mm": "mm",
         },
         "columns": {
             "frame": "0-based frame index",
             "id": f"fish identity, 0..{exp.fish - 1}",
             "n_views": "views of the raw measurement (0 = bridged by the motion prior)",
-            "sigma_mm": "smoother position standard deviation",
+            "sigma_mm": "position standard deviation, sqrt(trace(cov) / 3)",
+            "cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz": "covariance of the position: the "
+            "smoother's marginal (the triangulation's with the smoother off); large along "
+            "the ray where one view saw the fish",
             "reproj_px": "mean reprojection error of the raw triangulated point",
-            "ray_mm": "distance between the paired back-projected rays",
         },
         "fps": fps,
         "fish": exp.fish,

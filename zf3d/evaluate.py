@@ -15,6 +15,7 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
 from zf3d.errors import Zf3dError
+from zf3d.io.tables import COV_COLUMNS, covariance_matrices
 
 log = logging.getLogger(__name__)
 
@@ -258,7 +259,57 @@ def evaluate(
     out["rmse"] = float(np.sqrt(np.mean(d**2))) if d.size else None
     out["dims"] = len(position_columns(result, gt))
     out["threshold"] = float(threshold)
+    out.update(covariance_calibration(ev, result, gt))
     return out
+
+
+#: chi-square quantile of 3 degrees of freedom at 0.5 and 0.9: the median and the 90 %
+#: ellipsoid of a 3D Gaussian error, in squared Mahalanobis distance.
+CHI2_3 = {0.5: 2.366, 0.9: 6.251}
+
+
+def covariance_calibration(events: pd.DataFrame, result: pd.DataFrame, gt: pd.DataFrame) -> dict:
+    """How well a 3D result's covariances describe its errors against the truth.
+
+    For every matched pair (motmetrics ``MATCH`` / ``SWITCH`` events), the squared
+    Mahalanobis distance ``d2 = e' C^-1 e`` of the error ``e`` (result - truth, mm) under
+    the result's covariance ``C`` (the ``cov_*`` columns, mm^2). For calibrated
+    covariances ``d2`` is chi-square with 3 degrees of freedom: median 2.37, 90 % below
+    6.25. Matches stop at the threshold, so gross errors are not in it.
+
+    Returns
+    -------
+    dict
+        ``cov_median_d2`` and ``cov_within_90`` (share of matches with ``d2 <= 6.25``);
+        empty if the result has no ``cov_*`` columns (2D, or an older table).
+    """
+    if not set(COV_COLUMNS) <= set(result.columns) or "z" not in gt.columns:
+        return {}
+    m = events[events["Type"].isin(["MATCH", "SWITCH"])].reset_index()
+    keys = ["FrameId", "OId", "HId"]
+    if not len(m):
+        return {"cov_median_d2": None, "cov_within_90": None}
+    m = m[keys].astype({"FrameId": int})
+    cols = ["x", "y", "z"]
+    r = result.dropna(subset=cols).rename(columns={"frame": "FrameId", "id": "HId"})
+    g = gt.dropna(subset=cols).rename(columns={"frame": "FrameId", "id": "OId"})
+    r = r.astype({"FrameId": int}).drop_duplicates(["FrameId", "HId"])
+    g = g.astype({"FrameId": int}).drop_duplicates(["FrameId", "OId"])
+    # motmetrics keeps the ids' own types: match them to the tables' before joining.
+    m["OId"] = m["OId"].astype(g["OId"].dtype)
+    m["HId"] = m["HId"].astype(r["HId"].dtype)
+    j = m.merge(r[["FrameId", "HId", *cols, *COV_COLUMNS]], on=["FrameId", "HId"])
+    j = j.merge(g[["FrameId", "OId", *cols]], on=["FrameId", "OId"], suffixes=("", "_gt"))
+    cov = covariance_matrices(j)
+    err = j[cols].to_numpy(float) - j[[c + "_gt" for c in cols]].to_numpy(float)
+    ok = np.isfinite(cov).all(axis=(1, 2)) & (np.linalg.det(cov) > 0)
+    if not ok.any():
+        return {"cov_median_d2": None, "cov_within_90": None}
+    d2 = np.einsum("ni,ni->n", err[ok], np.linalg.solve(cov[ok], err[ok][:, :, None])[..., 0])
+    return {
+        "cov_median_d2": float(np.median(d2)),
+        "cov_within_90": float(np.mean(d2 <= CHI2_3[0.9])),
+    }
 
 
 def _plain(v):
@@ -283,4 +334,11 @@ def format_table(metrics: dict) -> str:
     widths = [max(len(h), len(v)) for h, v in zip(heads, vals, strict=True)]
     line1 = "  ".join(h.rjust(w) for h, w in zip(heads, widths, strict=True))
     line2 = "  ".join(v.rjust(w) for v, w in zip(vals, widths, strict=True))
-    return f"{line1}\n{line2}"
+    text = f"{line1}\n{line2}"
+    if metrics.get("cov_median_d2") is not None:
+        text += (
+            f"\ncovariances: median squared Mahalanobis error {metrics['cov_median_d2']:.2f} "
+            f"(calibrated: {CHI2_3[0.5]:.2f}), {100 * metrics['cov_within_90']:.1f} % of the "
+            "matches inside their 90 % ellipsoid"
+        )
+    return text

@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from zf3d.camera import CameraGroup, closest_point_to_rays, ray_distance, triangulate_rays
 from zf3d.errors import Zf3dError
+from zf3d.io.tables import COV_COLUMNS, covariance_columns, covariance_matrices
 
 log = logging.getLogger(__name__)
 
@@ -97,14 +98,6 @@ LENGTH_DIR_S = 0.1  # body_lengths: the body's direction from the motion over +-
 LENGTH_MIN_SPEED_MM_S = 15.0  # ... where the fish swam at least this fast, mm/s
 LENGTH_MIN_FORESHORTENING = 0.7  # ... and the body is seen at least this side-on (sin)
 SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
-COV_ENTRIES = {
-    "cov_xx": (0, 0),
-    "cov_xy": (0, 1),
-    "cov_xz": (0, 2),
-    "cov_yy": (1, 1),
-    "cov_yz": (1, 2),
-    "cov_zz": (2, 2),
-}
 
 
 def with_defaults(params: dict | None) -> dict:
@@ -676,7 +669,7 @@ def link3d(
     cand = np.stack(rows["cand"])
     out = pd.DataFrame({"frame": rows["frame"], "id": rows["id"]})
     out[["x", "y", "z"]] = np.stack(rows["z"])
-    for name, (i, j) in COV_ENTRIES.items():
+    for name, (i, j) in COV_COLUMNS.items():
         out[name] = cov[:, i, j]
     out["n_views"] = (cand >= 0).sum(axis=1)
     out["reproj_px"] = rows["reproj"]
@@ -690,14 +683,6 @@ def link3d(
     for v, (name, vw) in enumerate(zip(names, views, strict=True)):
         out[f"id_{name}"] = np.where(cand[:, v] >= 0, vw.ids[np.maximum(cand[:, v], 0)], -1)
     return out.sort_values(["frame", "id"]).reset_index(drop=True)
-
-
-def covariances(table: pd.DataFrame) -> np.ndarray:
-    """The ``cov_*`` columns of a table as an array (n, 3, 3), mm^2."""
-    cov = np.empty((len(table), 3, 3))
-    for name, (i, j) in COV_ENTRIES.items():
-        cov[:, i, j] = cov[:, j, i] = table[name].to_numpy(float)
-    return cov
 
 
 def _nearest_other(table: pd.DataFrame) -> np.ndarray:
@@ -1056,10 +1041,12 @@ def fuse(
     Returns
     -------
     DataFrame
-        ``frame, id, x, y, z`` (mm), ``vx, vy, vz`` (mm/s), ``sigma_mm`` (smoother
-        position std), ``n_views`` (views of the raw measurement, 0 = bridged by the motion
-        prior), ``reproj_px`` (reprojection error of the raw measurement), ``id_<view>``
-        (the 2D id used in each view, -1 if none).
+        ``frame, id, x, y, z`` (mm), ``vx, vy, vz`` (mm/s), ``sigma_mm`` (position std:
+        sqrt of the mean variance), ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, cov_zz``
+        (the position's covariance, mm^2: the smoother's marginal, or the triangulation's
+        with the smoother off, NaN where unknown), ``n_views`` (views of the raw
+        measurement, 0 = bridged by the motion prior), ``reproj_px`` (reprojection error
+        of the raw measurement), ``id_<view>`` (the 2D id used in each view, -1 if none).
     """
     from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
 
@@ -1087,7 +1074,7 @@ def fuse(
         meas = dense[["x", "y", "z"]].to_numpy(float)
         if sm["enabled"]:
             kw = {
-                "covariances": covariances(dense),
+                "covariances": covariance_matrices(dense),
                 "measurement_sigma_mm": sm["measurement_sigma_mm"],
                 "accel_sigma_mm_s2": sm["accel_sigma_mm_s2"],
                 "robust": sm["robust"],
@@ -1097,11 +1084,10 @@ def fuse(
                 res = smooth_track_fixed_lag(meas, fps, sm["fixed_lag_s"], **kw)
             else:
                 res = smooth_track(meas, fps, **kw)
-            pos, vel, sig = res.positions, res.velocities, res.sigma
-        else:
-            pos = meas
+            pos, vel, cov = res.positions, res.velocities, res.covariances
+        else:  # the triangulated points, with their triangulation covariance
+            pos, cov = meas, covariance_matrices(dense)
             vel = np.gradient(meas, 1.0 / fps, axis=0) if len(meas) > 1 else np.zeros_like(meas)
-            sig = np.full(len(meas), np.nan)
         df = pd.DataFrame(
             {
                 "frame": frames,
@@ -1112,7 +1098,8 @@ def fuse(
                 "vx": vel[:, 0],
                 "vy": vel[:, 1],
                 "vz": vel[:, 2],
-                "sigma_mm": sig,
+                "sigma_mm": np.sqrt(np.trace(cov, axis1=1, axis2=2) / 3.0),
+                **covariance_columns(cov),
                 "n_views": dense["n_views"].fillna(0).astype(int).to_numpy(),
                 "reproj_px": dense["reproj_px"].to_numpy(float),
                 **{

@@ -11,7 +11,8 @@ per frame. Factors, in the order of GTSAM's examples:
   dt]]`` of spectral density ``q``) between consecutive frames, so gaps are bridged by
   the motion prior;
 - initial values: measurements interpolated over gaps, finite-difference velocities;
-- optimizer: Levenberg-Marquardt; marginal covariances of the positions.
+- optimizer: Levenberg-Marquardt; marginal covariances of the positions (in the fixed-lag
+  mode, each frame's as it leaves the window).
 
 :func:`smooth_track` solves the whole track at once (offline). :func:`smooth_track_fixed_lag`
 streams it through GTSAM's ``BatchFixedLagSmoother``: the same factors, and each frame's
@@ -40,13 +41,30 @@ class SmoothResult:
         mm.
     velocities : ndarray, shape (n_frames, 3)
         mm/s.
-    sigma : ndarray, shape (n_frames,)
-        sqrt of the mean marginal position variance, mm (NaN if not computed).
+    covariances : ndarray, shape (n_frames, 3, 3)
+        Marginal covariance of each position, mm^2 (NaN if not computed).
     """
 
     positions: np.ndarray
     velocities: np.ndarray
-    sigma: np.ndarray
+    covariances: np.ndarray
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """sqrt of the mean marginal position variance, shape (n_frames,), mm."""
+        return np.sqrt(np.trace(self.covariances, axis1=1, axis2=2) / 3.0)
+
+
+def _marginals(graph, values, keys: list[int]) -> np.ndarray:
+    """Marginal covariances (len(keys), 3, 3) of the ``Point3`` keys; NaN if indeterminate."""
+    out = np.full((len(keys), 3, 3), np.nan)
+    try:
+        marg = gtsam.Marginals(graph, values)
+        for i, key in enumerate(keys):
+            out[i] = marg.marginalCovariance(key)
+    except RuntimeError as exc:  # indeterminate system: keep NaN, say so
+        log.warning("marginal covariances unavailable: %s", exc)
+    return out
 
 
 def _measurement_noise(covariances, sigma_mm: float, robust: str, robust_k: float):
@@ -146,16 +164,10 @@ def smooth_track(
     result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
     positions = np.array([result.atPoint3(X(k)) for k in range(n)])
     velocities = np.array([result.atPoint3(V(k)) for k in range(n)])
-    sigma = np.full(n, np.nan)
+    cov = np.full((n, 3, 3), np.nan)
     if covariance:
-        try:
-            marg = gtsam.Marginals(graph, result)
-            sigma = np.array(
-                [np.sqrt(np.trace(marg.marginalCovariance(X(k))) / 3) for k in range(n)]
-            )
-        except RuntimeError as exc:  # indeterminate system: keep NaN, say so
-            log.warning("marginal covariances unavailable: %s", exc)
-    return SmoothResult(positions, velocities, sigma)
+        cov = _marginals(graph, result, [X(k) for k in range(n)])
+    return SmoothResult(positions, velocities, cov)
 
 
 def smooth_track_fixed_lag(
@@ -167,6 +179,7 @@ def smooth_track_fixed_lag(
     accel_sigma_mm_s2: float = 3000.0,
     robust: str = "huber",
     robust_k: float = 1.345,
+    covariance: bool = True,
 ) -> SmoothResult:
     """Smooth one fish's triangulated points online, with a fixed lag.
 
@@ -181,11 +194,9 @@ def smooth_track_fixed_lag(
         As in :func:`smooth_track`.
     lag_s : float
         Smoother lag, s (> 0).
-
-    Returns
-    -------
-    SmoothResult
-        ``sigma`` is NaN (no marginals in the streaming mode).
+    covariance : bool
+        Marginal covariance of each frame's position when it leaves the window (from the
+        window's factors, so from no measurement later than ``k + lag``).
     """
     pts = np.asarray(points, dtype=np.float64)
     n = len(pts)
@@ -206,6 +217,7 @@ def smooth_track_fixed_lag(
     smoother = gtsam.BatchFixedLagSmoother((lag_frames + 0.5) * dt)
     positions = np.full((n, 3), np.nan)
     velocities = np.full((n, 3), np.nan)
+    cov = np.full((n, 3, 3), np.nan)
     first = int(np.flatnonzero(ok)[0])
     guess_x, guess_v = pts[first].copy(), np.zeros(3)
     for k in range(n):
@@ -235,7 +247,14 @@ def smooth_track_fixed_lag(
         if j >= 0:  # frame j leaves the window: its estimate is final
             positions[j] = smoother.calculateEstimatePoint3(X(j))
             velocities[j] = smoother.calculateEstimatePoint3(V(j))
-    for j in range(max(n - lag_frames, 0), n):
+            if covariance:
+                cov[j] = _marginals(smoother.getFactors(), smoother.calculateEstimate(), [X(j)])[0]
+    tail = list(range(max(n - lag_frames, 0), n))
+    for j in tail:
         positions[j] = smoother.calculateEstimatePoint3(X(j))
         velocities[j] = smoother.calculateEstimatePoint3(V(j))
-    return SmoothResult(positions, velocities, np.full(n, np.nan))
+    if covariance and tail:
+        cov[tail] = _marginals(
+            smoother.getFactors(), smoother.calculateEstimate(), [X(j) for j in tail]
+        )
+    return SmoothResult(positions, velocities, cov)

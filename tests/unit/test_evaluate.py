@@ -141,3 +141,27 @@ def test_crossing_partners_are_the_rows_next_to_a_fish_the_truth_leaves_out():
     bodies = evaluate(res, gt[~crossing_partners(gt, 15.0)], 5.0, "gt", 5)
     assert full["num_switches"] == 2
     assert bodies["num_switches"] == 0 and bodies["idf1"] == 1.0
+
+
+def test_covariance_calibration_of_errors_drawn_from_the_stated_covariances():
+    from zf3d.io.tables import covariance_columns
+
+    rng = np.random.default_rng(0)
+    gt = _tracks(n_frames=2000, n_ids=2)
+    # Anisotropic covariances, each row its own orientation; errors drawn from them.
+    a = rng.normal(size=(len(gt), 3, 3))
+    cov = np.einsum("nij,nkj->nik", a, a) + 0.1 * np.eye(3)
+    err = np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.normal(size=(len(gt), 3)))
+    res = gt.copy()
+    res[["x", "y", "z"]] = gt[["x", "y", "z"]].to_numpy() + err
+    m = evaluate(res.assign(**covariance_columns(cov)), gt, threshold=50)
+    assert m["cov_median_d2"] == pytest.approx(2.37, abs=0.2)
+    assert m["cov_within_90"] == pytest.approx(0.90, abs=0.02)
+    # Covariances 4 times too small: the errors look 2 sigma large.
+    over = evaluate(res.assign(**covariance_columns(cov / 4)), gt, threshold=50)
+    assert over["cov_median_d2"] == pytest.approx(4 * m["cov_median_d2"], rel=0.01)
+    assert over["cov_within_90"] < 0.5
+    # Without covariance columns (2D, older tables): no such entries.
+    assert "cov_median_d2" not in evaluate(res, gt, threshold=50)
+    assert "inside their 90 % ellipsoid" in format_table(m)
+    assert "ellipsoid" not in format_table(evaluate(res, gt, threshold=50))

@@ -4,6 +4,7 @@ import pytest
 
 from zf3d.evaluate import evaluate
 from zf3d.fuse3d import associate, fuse, link3d
+from zf3d.io.tables import covariance_matrices
 
 
 def _scene(stereo_group, n_fish=4, n_frames=90, seed=0):
@@ -78,6 +79,26 @@ def test_a_view_losing_a_fish_leaves_a_gap_the_smoother_bridges(stereo_group):
     assert res.groupby("frame")["id"].nunique().min() == 4
     m = evaluate(res, gt, threshold=5.0)
     assert m["num_switches"] == 0 and m["mota"] > 0.99
+
+
+def test_fused_covariance_is_long_along_the_ray_where_one_view_saw_the_fish(stereo_group):
+    gt, tracks = _scene(stereo_group)
+    top = tracks["top"]
+    drop = (top["frame"].between(40, 49)) & (top["id"] == top["id"].iloc[0])
+    one_view = {"single_view": True}
+    res = fuse(stereo_group, {**tracks, "top": top[~drop]}, n_fish=4, fps=30.0, params=one_view)
+    cov = covariance_matrices(res)
+    assert np.isfinite(cov).all()
+    np.testing.assert_allclose(res["sigma_mm"], np.sqrt(np.trace(cov, axis1=1, axis2=2) / 3))
+    one = np.flatnonzero(res["n_views"].to_numpy() == 1)
+    two = np.flatnonzero(res["n_views"].to_numpy() == 2)
+    assert len(one) >= 5
+    # Seen by the front camera alone: the long axis of the covariance is its ray.
+    w, vec = np.linalg.eigh(cov[one])
+    ray = res[["x", "y", "z"]].to_numpy()[one] - stereo_group["front"].center
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    assert (np.abs(np.einsum("ij,ij->i", vec[:, :, 2], ray)) > 0.95).all()
+    assert np.median(w[:, 2]) > 10 * np.median(np.linalg.eigvalsh(cov[two])[:, 2])
 
 
 def test_relink_undoes_a_3d_swap_across_an_interaction():

@@ -46,10 +46,17 @@ def test_fixed_lag_matches_batch_and_never_looks_past_the_lag():
     truth = np.column_stack([60 * np.sin(t), 40 * np.cos(0.7 * t), 550 + 10 * t])
     meas = truth + rng.normal(0.0, 1.0, truth.shape)
     meas[100:110] = np.nan  # a gap bridged by the motion prior
-    batch = smooth_track(meas, 30.0, covariance=False)
+    batch = smooth_track(meas, 30.0)
     lag = smooth_track_fixed_lag(meas, 30.0, 0.5)
-    assert np.isfinite(lag.positions).all() and np.isnan(lag.sigma).all()
+    assert np.isfinite(lag.positions).all() and np.isfinite(lag.covariances).all()
     assert np.abs(lag.positions - batch.positions).max() < 0.5  # mm, a 15-frame lag
+    # Each frame's covariance as it leaves the window: what the batch smoother says where
+    # 15 later frames hold about all the information (not just before the gap, nor at the
+    # end, where the window is the whole future).
+    inner = np.r_[20:85, 125:200]
+    np.testing.assert_allclose(lag.sigma[inner], batch.sigma[inner], rtol=0.05)
+    assert lag.sigma[105] > 2 * np.median(lag.sigma)
+    np.testing.assert_allclose(lag.covariances, np.swapaxes(lag.covariances, 1, 2))
     # causal: a change at frame 200 leaves every frame before 200 - lag untouched
     moved = meas.copy()
     moved[200] += 50.0
@@ -58,3 +65,26 @@ def test_fixed_lag_matches_batch_and_never_looks_past_the_lag():
     assert np.abs(again.positions[185:] - lag.positions[185:]).max() > 0.1
     with pytest.raises(ValueError, match="lag_s"):
         smooth_track_fixed_lag(meas, 30.0, 0.0)
+
+
+def test_covariances_are_the_marginals_and_keep_the_measurement_shape():
+    rng = np.random.default_rng(2)
+    true = _truth(n=120)
+    meas = true + rng.normal(0, 0.5, true.shape)
+    # Frames 40-59 seen by one camera only: long along its ray (here the z axis).
+    ray = np.diag([0.25, 0.25, 100.0**2])
+    cov_in = np.tile(np.eye(3) * 0.25, (len(meas), 1, 1))
+    cov_in[40:60] = ray
+    res = smooth_track(meas, 30.0, covariances=cov_in, accel_sigma_mm_s2=500.0, robust="none")
+    cov = res.covariances
+    assert cov.shape == (120, 3, 3) and np.isfinite(cov).all()
+    np.testing.assert_allclose(cov, np.swapaxes(cov, 1, 2), atol=1e-12)
+    assert (np.linalg.eigvalsh(cov) > 0).all()
+    np.testing.assert_allclose(res.sigma, np.sqrt(np.trace(cov, axis1=1, axis2=2) / 3))
+    # Inside the one-view stretch the motion prior bounds z, but far less than x and y.
+    mid = cov[50]
+    assert mid[2, 2] > 10 * max(mid[0, 0], mid[1, 1])
+    assert cov[10, 2, 2] < 0.3 and mid[2, 2] > 5 * cov[10, 2, 2]
+    # Without marginals the covariances are NaN, and so is sigma.
+    none = smooth_track(meas, 30.0, covariance=False)
+    assert np.isnan(none.covariances).all() and np.isnan(none.sigma).all()

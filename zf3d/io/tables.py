@@ -21,6 +21,28 @@ DETECTION_COLUMNS = ["frame", "x", "y"]
 # Optional detection columns: NaN allowed (no size, not flagged), inf never.
 DETECTION_OPTIONAL = ["major", "minor", "angle", "occluded"]
 MAX_FRAME = 2**31 - 1  # frame numbers beyond this overflow downstream integer arrays
+#: The six entries of a 3D position's covariance (mm^2) as table columns: name -> (row, col).
+COV_COLUMNS = {
+    "cov_xx": (0, 0),
+    "cov_xy": (0, 1),
+    "cov_xz": (0, 2),
+    "cov_yy": (1, 1),
+    "cov_yz": (1, 2),
+    "cov_zz": (2, 2),
+}
+
+
+def covariance_matrices(table: pd.DataFrame) -> np.ndarray:
+    """The :data:`COV_COLUMNS` of a table as symmetric matrices, shape (n_rows, 3, 3)."""
+    cov = np.empty((len(table), 3, 3))
+    for name, (i, j) in COV_COLUMNS.items():
+        cov[:, i, j] = cov[:, j, i] = table[name].to_numpy(float)
+    return cov
+
+
+def covariance_columns(cov: np.ndarray) -> dict[str, np.ndarray]:
+    """Matrices (n, 3, 3) to the :data:`COV_COLUMNS` (name -> array of shape (n,))."""
+    return {name: cov[:, i, j] for name, (i, j) in COV_COLUMNS.items()}
 
 
 @contextlib.contextmanager
