@@ -110,7 +110,9 @@ properties:
         properties:
           enabled: {type: boolean, default: true}
           measurement_sigma_mm: {type: number, exclusiveMinimum: 0, default: 1.0, description: "Used where a point has no covariance, mm."}
-          accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: "White-noise acceleration, mm/s^2."}
+          accel_sigma_mm_s2: {type: number, exclusiveMinimum: 0, default: 3000.0, description: "White-noise acceleration, mm/s^2 (with fit_noise: the fit's starting value; link3d's motion gate always uses it)."}
+          shared_scale: {type: number, minimum: 1, default: 16.0, description: "Factor on the covariance of a measurement whose detection stood for several fish (external detections without 2D identities): the blob centre is off each fish by about half their distance for the whole merge. 16 = 4 x sigma_merged_px."}
+          fit_noise: {type: boolean, default: true, description: "Fit the white-noise acceleration and a measurement-covariance scale (>= 1) to the recording's own 3D measurements (maximum likelihood of a constant-velocity Kalman filter); the values go to tracks3d.meta.yaml."}
           robust: {enum: [huber, cauchy, none], default: huber}
           robust_k: {type: number, exclusiveMinimum: 0, default: 1.345}
           fixed_lag_s: {type: number, minimum: 0, default: 0.0, description: "0: smooth each track at once (offline). > 0: GTSAM's BatchFixedLagSmoother with this lag, s; each frame is final once the lag has passed (online / streaming use)."}

@@ -413,6 +413,7 @@ def cmd_fuse3d(a) -> None:
         "fps": fps,
         "fish": exp.fish,
         "views": exp.views,
+        **({"smoother": res.attrs["smoother"]} if "smoother" in res.attrs else {}),
         # relative to the meta file: results stay byte-identical wherever they are written
         "calibration": os.path.relpath(calib_path, out),
     }

@@ -66,6 +66,8 @@ DEFAULTS = {
         "enabled": True,
         "measurement_sigma_mm": 1.0,
         "accel_sigma_mm_s2": 3000.0,
+        "fit_noise": True,
+        "shared_scale": 16.0,
         "robust": "huber",
         "robust_k": 1.345,
         "fixed_lag_s": 0.0,
@@ -1048,7 +1050,7 @@ def fuse(
         measurement, 0 = bridged by the motion prior), ``reproj_px`` (reprojection error
         of the raw measurement), ``id_<view>`` (the 2D id used in each view, -1 if none).
     """
-    from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
+    from zf3d.smooth import fit_noise, smooth_track, smooth_track_fixed_lag  # the gtsam user
 
     p = with_defaults(params)
     if len(group) < 2:
@@ -1066,17 +1068,41 @@ def fuse(
     # bridged across its gap.
     linked = linked.sort_values(["id", "frame"])
     new_seg = (linked["id"].diff() != 0) | (linked["frame"].diff() > p["max_gap_frames"] + 1)
-    segments = linked.groupby(new_seg.cumsum())
-    for _, g in tqdm(segments, desc="smooth", unit="segment", leave=False):
-        fid = g["id"].iloc[0]
+    segments = []
+    for _, g in linked.groupby(new_seg.cumsum()):
         frames = np.arange(g["frame"].min(), g["frame"].max() + 1)
         dense = g.set_index("frame").reindex(frames)
+        cov = covariance_matrices(dense)
+        # rows without a covariance get the smoother's isotropic fallback
+        cov[~np.isfinite(cov).all(axis=(1, 2))] = np.eye(3) * sm["measurement_sigma_mm"] ** 2
+        # An unlinked detection that explains several fish is their blob's centre, off
+        # each fish by about half their distance for the whole merge: the motion prior
+        # bridges the merge, the detection only bounds it.
+        cov[dense["shared"].eq(True).to_numpy()] *= sm["shared_scale"]
+        segments.append((g["id"].iloc[0], frames, dense, cov))
+    accel, scale = sm["accel_sigma_mm_s2"], 1.0
+    if sm["enabled"] and sm["fit_noise"]:
+        fit = fit_noise(
+            [d[["x", "y", "z"]].to_numpy(float) for _, _, d, _ in segments],
+            [c for *_, c in segments],
+            fps,
+            accel0_mm_s2=accel,
+        )
+        accel, scale = fit.accel_sigma_mm_s2, fit.measurement_scale
+        log.info(
+            "smoother noise fitted to %d measurements: white-noise acceleration %.0f mm/s^2, "
+            "measurement covariances x %.2f",
+            fit.n_measurements,
+            accel,
+            scale,
+        )
+    for fid, frames, dense, meas_cov in tqdm(segments, desc="smooth", unit="segment", leave=False):
         meas = dense[["x", "y", "z"]].to_numpy(float)
         if sm["enabled"]:
             kw = {
-                "covariances": covariance_matrices(dense),
+                "covariances": scale * meas_cov,
                 "measurement_sigma_mm": sm["measurement_sigma_mm"],
-                "accel_sigma_mm_s2": sm["accel_sigma_mm_s2"],
+                "accel_sigma_mm_s2": accel,
                 "robust": sm["robust"],
                 "robust_k": sm["robust_k"],
             }
@@ -1119,6 +1145,8 @@ def fuse(
         res["id"].nunique(),
         float(np.nanmedian(res["reproj_px"])) if res["reproj_px"].notna().any() else float("nan"),
     )
+    if sm["enabled"]:
+        res.attrs["smoother"] = {"accel_sigma_mm_s2": accel, "measurement_scale": scale}
     return res
 
 

@@ -30,6 +30,8 @@ from gtsam.symbol_shorthand import V, X
 
 log = logging.getLogger(__name__)
 
+START_SPEED_MM_S = 200.0  # fit_noise: velocity std of a chunk's first state (a fast fish)
+
 
 @dataclass
 class SmoothResult:
@@ -65,6 +67,142 @@ def _marginals(graph, values, keys: list[int]) -> np.ndarray:
     except RuntimeError as exc:  # indeterminate system: keep NaN, say so
         log.warning("marginal covariances unavailable: %s", exc)
     return out
+
+
+@dataclass
+class NoiseFit:
+    """Smoother noise fitted to a recording's 3D measurements (:func:`fit_noise`).
+
+    Attributes
+    ----------
+    accel_sigma_mm_s2 : float
+        White-noise acceleration, mm/s^2.
+    measurement_scale : float
+        Factor (>= 1) on the measurement covariances.
+    n_measurements : int
+        Measurements the likelihood used.
+    """
+
+    accel_sigma_mm_s2: float
+    measurement_scale: float
+    n_measurements: int
+
+
+def _cv_neg_loglik(
+    z: np.ndarray, cov: np.ndarray, dt: float, accel: float, huber_k: float
+) -> float:
+    """Robust negative log-likelihood of measurement chunks under a constant-velocity model.
+
+    ``z`` (B, L, 3) mm, NaN where a chunk has no measurement; ``cov`` (B, L, 3, 3) mm^2.
+    The Kalman filter's innovations (prediction error decomposition); an innovation beyond
+    ``huber_k`` sigmas counts linearly and updates the state with Huber's weight, so wrong
+    associations do not set the noise.
+    """
+    B, L = z.shape[:2]
+    F = np.eye(6)
+    F[:3, 3:] = dt * np.eye(3)
+    gram = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+    Q = np.kron(gram, np.eye(3)) * accel**2 * dt  # the smoother's WNOA factor covariance
+    ok = np.isfinite(z).all(axis=-1) & np.isfinite(cov).all(axis=(-1, -2))
+    x = np.zeros((B, 6))
+    P = np.zeros((B, 6, 6))
+    started = np.zeros(B, bool)
+    total = 0.0
+    for k in range(L):
+        o = ok[:, k]
+        first = o & ~started
+        # a chunk starts at its first measurement, with a broad velocity prior
+        x[first, :3], x[first, 3:] = z[first, k], 0.0
+        P[first] = 0.0
+        P[first, :3, :3] = cov[first, k]
+        P[first, 3:, 3:] = np.eye(3) * START_SPEED_MM_S**2
+        run = started.copy()
+        started |= first
+        if run.any():
+            x[run] = x[run] @ F.T
+            P[run] = F @ P[run] @ F.T + Q
+        u = run & o
+        if not u.any():
+            continue
+        nu = z[u, k] - x[u, :3]
+        S = P[u, :3, :3] + cov[u, k]
+        Si = np.linalg.inv(S)
+        d = np.sqrt(np.maximum(np.einsum("bi,bij,bj->b", nu, Si, nu), 0.0))
+        rho = np.where(d < huber_k, d**2, 2 * huber_k * d - huber_k**2)
+        total += 0.5 * float((np.linalg.slogdet(S)[1] + rho).sum())
+        weight = np.where(d < huber_k, 1.0, huber_k / np.maximum(d, 1e-12))
+        gain = P[u, :, :3] @ Si * weight[:, None, None]
+        x[u] += np.einsum("bij,bj->bi", gain, nu)
+        P[u] -= gain @ P[u, :3, :]
+    return total
+
+
+def fit_noise(
+    points: list[np.ndarray],
+    covariances: list[np.ndarray],
+    fps: float,
+    accel0_mm_s2: float = 3000.0,
+    chunk: int = 300,
+    huber_k: float = 5.0,
+) -> NoiseFit:
+    """Fit the white-noise acceleration and a measurement-covariance scale to 3D tracks.
+
+    Maximum likelihood of the tracks' constant-velocity Kalman innovations over
+    ``(log accel, log scale)`` (Nelder-Mead), the scale bounded below by 1. Below 1 the
+    fit would say the measurements are better than their covariances: on 2D-tracker
+    output the errors are mostly slow (a body-centre offset that lasts), which no
+    smoothing removes and a white-noise fit does not see, so the stated covariances stay.
+    Tracks are cut into chunks of at most ``chunk`` frames that the filter runs side by
+    side.
+
+    Parameters
+    ----------
+    points : list of ndarray, each (n_frames_i, 3)
+        One fish's consecutive frames per entry, mm; NaN rows are gaps.
+    covariances : list of ndarray, each (n_frames_i, 3, 3)
+        Their measurement covariances, mm^2.
+    fps : float
+        Frame rate, 1/s.
+    accel0_mm_s2 : float
+        Starting value, mm/s^2.
+    chunk : int
+    huber_k : float
+        Innovations beyond this many sigmas count linearly.
+
+    Returns
+    -------
+    NoiseFit
+    """
+    from scipy.optimize import minimize
+
+    zs, cs = [], []
+    for z, c in zip(points, covariances, strict=True):
+        for a in range(0, len(z), chunk):
+            if np.isfinite(z[a : a + chunk]).all(axis=1).sum() >= 3:
+                zs.append(z[a : a + chunk])
+                cs.append(c[a : a + chunk])
+    if not zs:
+        raise ValueError("fit_noise needs a track with at least 3 measurements")
+    L = max(len(z) for z in zs)
+    Z = np.full((len(zs), L, 3), np.nan)
+    C = np.full((len(zs), L, 3, 3), np.nan)
+    for b, (z, c) in enumerate(zip(zs, cs, strict=True)):
+        Z[b, : len(z)], C[b, : len(z)] = z, c
+    dt = 1.0 / fps
+    lo, hi = np.log([1.0, 1e5])  # mm/s^2: a resting fish to a startle
+
+    def unpack(th):
+        return float(np.exp(np.clip(th[0], lo, hi))), float(np.exp(max(th[1], 0.0)))
+
+    def cost(th):
+        accel, scale = unpack(th)
+        return _cv_neg_loglik(Z, scale * C, dt, accel, huber_k)
+
+    x0 = np.array([np.log(accel0_mm_s2), 0.5])
+    simplex = np.vstack([x0, x0 + np.eye(2)])
+    opt = {"initial_simplex": simplex, "xatol": 0.02, "fatol": 0.1, "maxiter": 200}
+    accel, scale = unpack(minimize(cost, x0, method="Nelder-Mead", options=opt).x)
+    return NoiseFit(accel, scale, int(np.isfinite(Z).all(axis=-1).sum()))
 
 
 def _measurement_noise(covariances, sigma_mm: float, robust: str, robust_k: float):

@@ -98,7 +98,22 @@ def test_fused_covariance_is_long_along_the_ray_where_one_view_saw_the_fish(ster
     ray = res[["x", "y", "z"]].to_numpy()[one] - stereo_group["front"].center
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     assert (np.abs(np.einsum("ij,ij->i", vec[:, :, 2], ray)) > 0.95).all()
-    assert np.median(w[:, 2]) > 10 * np.median(np.linalg.eigvalsh(cov[two])[:, 2])
+    # ... and longer than across it, and than any axis where both views saw the fish (the
+    # motion prior bounds it: the scene's smooth curves give a small fitted acceleration).
+    assert (w[:, 2] > 3 * w[:, 1]).all()
+    assert np.median(w[:, 2]) > 3 * np.median(np.linalg.eigvalsh(cov[two])[:, 2])
+
+
+def test_fuse_fits_the_smoother_noise_unless_told_not_to(stereo_group):
+    gt, tracks = _scene(stereo_group)
+    fitted = fuse(stereo_group, tracks, n_fish=4, fps=30.0).attrs["smoother"]
+    # smooth sinusoids: far below the 3000 mm/s^2 default, and the noise is what it says
+    assert 1.0 < fitted["accel_sigma_mm_s2"] < 1000.0 and fitted["measurement_scale"] >= 1.0
+    fixed = {"smoother": {"fit_noise": False, "accel_sigma_mm_s2": 750.0}}
+    res = fuse(stereo_group, tracks, n_fish=4, fps=30.0, params=fixed)
+    assert res.attrs["smoother"] == {"accel_sigma_mm_s2": 750.0, "measurement_scale": 1.0}
+    off = fuse(stereo_group, tracks, n_fish=4, fps=30.0, params={"smoother": {"enabled": False}})
+    assert "smoother" not in off.attrs
 
 
 def test_relink_undoes_a_3d_swap_across_an_interaction():

@@ -88,3 +88,41 @@ def test_covariances_are_the_marginals_and_keep_the_measurement_shape():
     # Without marginals the covariances are NaN, and so is sigma.
     none = smooth_track(meas, 30.0, covariance=False)
     assert np.isnan(none.covariances).all() and np.isnan(none.sigma).all()
+
+
+def _random_accel_tracks(rng, accel, noise, n_tracks=5, n=400, fps=30.0):
+    """White-noise-acceleration tracks (mm) and their noisy measurements, 10 % missing."""
+    dt = 1.0 / fps
+    points = []
+    for _ in range(n_tracks):
+        a = rng.normal(0.0, accel, (n, 3))
+        v = np.array([30.0, 0.0, 0.0]) + np.cumsum(a * dt, axis=0)
+        x = np.cumsum(v * dt, axis=0)
+        m = x + rng.normal(0.0, noise, x.shape)
+        m[rng.random(n) < 0.1] = np.nan
+        m[50] += 30.0  # one wrong association per track
+        points.append(m)
+    return points, [np.tile(np.eye(3), (n, 1, 1)) for _ in points]
+
+
+@pytest.mark.parametrize("accel, noise", [(200.0, 2.0), (1000.0, 3.0)])
+def test_fit_noise_recovers_the_acceleration_and_the_measurement_noise(accel, noise):
+    from zf3d.smooth import fit_noise
+
+    points, covs = _random_accel_tracks(np.random.default_rng(0), accel, noise)
+    fit = fit_noise(points, covs, 30.0)
+    assert fit.accel_sigma_mm_s2 == pytest.approx(accel, rel=0.15)
+    assert fit.measurement_scale == pytest.approx(noise**2, rel=0.2)
+    assert fit.n_measurements == sum(np.isfinite(p).all(axis=1).sum() for p in points)
+
+
+def test_fit_noise_never_shrinks_the_stated_covariances():
+    from zf3d.smooth import fit_noise
+
+    # 0.5 mm of noise against covariances that say 1 mm: the scale stays 1.
+    points, covs = _random_accel_tracks(np.random.default_rng(1), 500.0, 0.5)
+    fit = fit_noise(points, covs, 30.0)
+    assert fit.measurement_scale == 1.0
+    assert fit.accel_sigma_mm_s2 == pytest.approx(500.0, rel=0.2)
+    with pytest.raises(ValueError, match="at least 3"):
+        fit_noise([np.full((5, 3), np.nan)], [np.tile(np.eye(3), (5, 1, 1))], 30.0)
