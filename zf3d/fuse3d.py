@@ -1081,13 +1081,18 @@ def fuse(
         cov[dense["shared"].eq(True).to_numpy()] *= sm["shared_scale"]
         segments.append((g["id"].iloc[0], frames, dense, cov))
     accel, scale = sm["accel_sigma_mm_s2"], 1.0
+    fit = None
     if sm["enabled"] and sm["fit_noise"]:
-        fit = fit_noise(
-            [d[["x", "y", "z"]].to_numpy(float) for _, _, d, _ in segments],
-            [c for *_, c in segments],
-            fps,
-            accel0_mm_s2=accel,
-        )
+        try:
+            fit = fit_noise(
+                [d[["x", "y", "z"]].to_numpy(float) for _, _, d, _ in segments],
+                [c for *_, c in segments],
+                fps,
+                accel0_mm_s2=accel,
+            )
+        except ValueError as exc:  # too few measurements: keep the configured noise
+            log.warning("smoother: %s; using accel_sigma_mm_s2 = %g", exc, accel)
+    if fit is not None:
         accel, scale = fit.accel_sigma_mm_s2, fit.measurement_scale
         log.info(
             "smoother noise fitted to %d measurements: white-noise acceleration %.0f mm/s^2, "

@@ -144,6 +144,8 @@ def fit_noise(
     accel0_mm_s2: float = 3000.0,
     chunk: int = 300,
     huber_k: float = 5.0,
+    max_chunks: int = 1000,
+    min_measurements: int = 30,
 ) -> NoiseFit:
     """Fit the white-noise acceleration and a measurement-covariance scale to 3D tracks.
 
@@ -153,7 +155,8 @@ def fit_noise(
     output the errors are mostly slow (a body-centre offset that lasts), which no
     smoothing removes and a white-noise fit does not see, so the stated covariances stay.
     Tracks are cut into chunks of at most ``chunk`` frames that the filter runs side by
-    side.
+    side; of more than ``max_chunks`` chunks an evenly spaced subset is used (two
+    parameters need no more, and memory stays bounded on hour-long recordings).
 
     Parameters
     ----------
@@ -168,6 +171,9 @@ def fit_noise(
     chunk : int
     huber_k : float
         Innovations beyond this many sigmas count linearly.
+    max_chunks : int
+    min_measurements : int
+        Fewer usable measurements raise ``ValueError``.
 
     Returns
     -------
@@ -181,8 +187,15 @@ def fit_noise(
             if np.isfinite(z[a : a + chunk]).all(axis=1).sum() >= 3:
                 zs.append(z[a : a + chunk])
                 cs.append(c[a : a + chunk])
-    if not zs:
-        raise ValueError("fit_noise needs a track with at least 3 measurements")
+    n_used = sum(int(np.isfinite(z).all(axis=1).sum()) for z in zs)
+    if n_used < min_measurements:
+        raise ValueError(
+            f"{n_used} 3D measurements in stretches of 3 or more are too few to fit the "
+            f"noise ({min_measurements} needed)"
+        )
+    if len(zs) > max_chunks:
+        keep = np.linspace(0, len(zs) - 1, max_chunks).round().astype(int)
+        zs, cs = [zs[i] for i in keep], [cs[i] for i in keep]
     L = max(len(z) for z in zs)
     Z = np.full((len(zs), L, 3), np.nan)
     C = np.full((len(zs), L, 3, 3), np.nan)

@@ -1,3 +1,5 @@
+import logging
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -104,7 +106,7 @@ def test_fused_covariance_is_long_along_the_ray_where_one_view_saw_the_fish(ster
     assert np.median(w[:, 2]) > 3 * np.median(np.linalg.eigvalsh(cov[two])[:, 2])
 
 
-def test_fuse_fits_the_smoother_noise_unless_told_not_to(stereo_group):
+def test_fuse_fits_the_smoother_noise_unless_told_not_to(stereo_group, caplog):
     gt, tracks = _scene(stereo_group)
     fitted = fuse(stereo_group, tracks, n_fish=4, fps=30.0).attrs["smoother"]
     # smooth sinusoids: far below the 3000 mm/s^2 default, and the noise is what it says
@@ -114,6 +116,12 @@ def test_fuse_fits_the_smoother_noise_unless_told_not_to(stereo_group):
     assert res.attrs["smoother"] == {"accel_sigma_mm_s2": 750.0, "measurement_scale": 1.0}
     off = fuse(stereo_group, tracks, n_fish=4, fps=30.0, params={"smoother": {"enabled": False}})
     assert "smoother" not in off.attrs
+    # Too short to fit: the configured noise, and a warning that says so.
+    short = {v: t[t["frame"] < 6] for v, t in tracks.items()}
+    with caplog.at_level(logging.WARNING, logger="zf3d.fuse3d"):
+        res = fuse(stereo_group, short, n_fish=4, fps=30.0)
+    assert res.attrs["smoother"]["accel_sigma_mm_s2"] == 3000.0
+    assert "too few to fit the noise" in caplog.text
 
 
 def test_relink_undoes_a_3d_swap_across_an_interaction():

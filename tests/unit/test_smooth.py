@@ -124,5 +124,9 @@ def test_fit_noise_never_shrinks_the_stated_covariances():
     fit = fit_noise(points, covs, 30.0)
     assert fit.measurement_scale == 1.0
     assert fit.accel_sigma_mm_s2 == pytest.approx(500.0, rel=0.2)
-    with pytest.raises(ValueError, match="at least 3"):
+    with pytest.raises(ValueError, match="too few to fit"):
         fit_noise([np.full((5, 3), np.nan)], [np.tile(np.eye(3), (5, 1, 1))], 30.0)
+    # An evenly spaced subset of the chunks gives about the same fit.
+    sub = fit_noise(points, covs, 30.0, chunk=200, max_chunks=4)
+    assert sub.n_measurements < 0.5 * fit.n_measurements
+    assert sub.accel_sigma_mm_s2 == pytest.approx(fit.accel_sigma_mm_s2, rel=0.3)
