@@ -4,7 +4,8 @@ Prints a table: decode-only frames/s (OpenCV, to grey), track2d frames/s (backgr
 sampling included), their ratio, the ratio with two chunks tracked in two processes
 (``chunk_frames`` = half the video, ``workers: 2``), and the peak resident memory of each measurement (each
 runs in its own process so the peaks do not mix). Also the GTSAM smoothing time per 1000
-frames per fish, and the wall time of the whole workflow on `make demo`'s example.
+frames per fish, the smoother-noise fit's, and the wall time of the whole workflow on
+`make demo`'s example.
 
 Usage::
 
@@ -55,13 +56,15 @@ print(json.dumps({"fps": src.n_frames / dt, "frames": src.n_frames, "ids": int(d
 SMOOTH = """
 import json, time
 import numpy as np
-from zf3d.smooth import smooth_track
+from zf3d.smooth import fit_noise, smooth_track
 rng = np.random.default_rng(0); n = 1000
 t = np.arange(n) / 30.0
 truth = np.column_stack([60 * np.sin(t), 40 * np.cos(0.7 * t), 550 + 10 * t])
 meas = truth + rng.normal(0, 1.0, truth.shape)
+cov = np.tile(np.eye(3), (n, 1, 1))
 t0 = time.perf_counter(); smooth_track(meas, 30.0); dt = time.perf_counter() - t0
-print(json.dumps({"s_per_1000_frames_per_fish": dt}))
+t0 = time.perf_counter(); fit_noise([meas] * 10, [cov] * 10, 30.0); fit = time.perf_counter() - t0
+print(json.dumps({"s_per_1000_frames_per_fish": dt, "fit_s_per_1000_frames_per_fish": fit / 10}))
 """
 
 
@@ -160,6 +163,8 @@ def main() -> None:
     lines += [
         "",
         f"GTSAM smoothing: {sm['s_per_1000_frames_per_fish']:.3f} s per 1000 frames per fish",
+        f"Smoother noise fit (`zf3d.smooth.fit_noise`, 10 fish x 1000 frames): "
+        f"{sm['fit_s_per_1000_frames_per_fish']:.3f} s per 1000 frames per fish",
     ]
     if demo is not None:
         lines.append(
