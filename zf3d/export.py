@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from zf3d.io.tables import atomic_path, write_table
+from zf3d.io.tables import COV_COLUMNS, atomic_path, write_table
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ _UNITS = {
     "turning_rate_3d": "deg/s",
     "depth": "{u}",
     "sigma_mm": "mm",
-    **{f"cov_{a}": "mm^2" for a in ("xx", "xy", "xz", "yy", "yz", "zz")},
+    **dict.fromkeys(COV_COLUMNS, "mm^2"),
     "reproj_px": "px",
     "major": "px",
     "minor": "px",
@@ -471,7 +471,8 @@ def write_exports(
 
     table = table.assign(confidence=_confidence(table, len(meta.get("views") or []) or None))
     extra = {"observed": "observed"}
-    extra.update({c: c for c in ("sigma_mm", "reproj_px", "n_views", "n_in_blob") if c in table})
+    per_row = ("sigma_mm", *COV_COLUMNS, "reproj_px", "n_views", "n_in_blob")
+    extra.update({c: c for c in per_row if c in table})
     ds = to_movement_dataset(
         table,
         fps,
@@ -487,7 +488,7 @@ def write_exports(
             "or 1 / fish sharing the blob (2D)",
         },
     )
-    for name in ("sigma_mm", "reproj_px"):
+    for name in ("sigma_mm", *COV_COLUMNS, "reproj_px"):
         if name in ds:
             ds[name].attrs["units"] = units[name]
     write_netcdf(ds, paths["netcdf"])

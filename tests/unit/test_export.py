@@ -60,6 +60,7 @@ def _tracks3d(n=40):
             analytic_velocity=True,
         )
         d["sigma_mm"] = 0.4
+        d = d.assign(cov_xx=0.16, cov_xy=0.01, cov_xz=0.0, cov_yy=0.16, cov_yz=0.0, cov_zz=0.9)
         d["n_views"] = 2
         d["reproj_px"] = 0.3
         d["id_top"] = fid
@@ -103,7 +104,8 @@ def test_tracks3d_parquet_round_trip_with_units(tmp_path):
     pd.testing.assert_frame_equal(back, expected)
     assert list(back.columns) == [
         "frame", "time_s", "id", "x", "y", "z", "vx", "vy", "vz",
-        "sigma_mm", "n_views", "reproj_px", "id_top", "id_front", "observed",
+        "sigma_mm", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz",
+        "n_views", "reproj_px", "id_top", "id_front", "observed",
     ]  # fmt: skip
     assert len(back) == len(tracks)
     # the stage's velocity is kept, not recomputed
@@ -270,6 +272,9 @@ def test_netcdf_layout_dims_coords_values(tmp_path):
     assert conf.sel(individuals="id_2").isel(time=slice(20, 25)).isnull().all()
     assert ds["observed"].dtype == bool
     assert ds["sigma_mm"].attrs["units"] == "mm"
+    # The position covariance travels as six variables of (time, individuals), mm^2.
+    assert ds["cov_zz"].attrs["units"] == "mm^2"
+    np.testing.assert_allclose(ds["cov_zz"].sel(individuals="id_0").isel(time=slice(0, 40)), 0.9)
 
 
 def test_netcdf_2d_confidence_from_blob_sharing(tmp_path):
