@@ -56,7 +56,8 @@ print(json.dumps({"fps": src.n_frames / dt, "frames": src.n_frames, "ids": int(d
 SMOOTH = """
 import json, time
 import numpy as np
-from zf3d.smooth import fit_noise, smooth_track
+from zf3d.kalman import fit_noise
+from zf3d.smooth import smooth_track
 rng = np.random.default_rng(0); n = 1000
 t = np.arange(n) / 30.0
 truth = np.column_stack([60 * np.sin(t), 40 * np.cos(0.7 * t), 550 + 10 * t])
@@ -163,7 +164,7 @@ def main() -> None:
     lines += [
         "",
         f"GTSAM smoothing: {sm['s_per_1000_frames_per_fish']:.3f} s per 1000 frames per fish",
-        f"Smoother noise fit (`zf3d.smooth.fit_noise`, 10 fish x 1000 frames): "
+        f"Smoother noise fit (`zf3d.kalman.fit_noise`, 10 fish x 1000 frames): "
         f"{sm['fit_s_per_1000_frames_per_fish']:.3f} s per 1000 frames per fish",
     ]
     if demo is not None:

@@ -41,6 +41,7 @@ from tqdm import tqdm
 from zf3d.camera import CameraGroup, closest_point_to_rays, ray_distance, triangulate_rays
 from zf3d.errors import Zf3dError
 from zf3d.io.tables import COV_COLUMNS, covariance_columns, covariance_matrices
+from zf3d.kalman import CVKalman, fit_noise
 
 log = logging.getLogger(__name__)
 
@@ -239,55 +240,6 @@ def _ray_measurement(
     return o + along * d, sig**2 * (np.eye(3) - dd) + SINGLE_VIEW_ALONG_MM**2 * dd
 
 
-class _Kalman:
-    """Constant-velocity Kalman filters of all 3D tracks (state: position mm, velocity mm/frame).
-
-    White-noise acceleration of spectral density ``q`` (mm^2/frame^3), the same motion model
-    as the smoother's.
-    """
-
-    def __init__(self, n: int, q: float) -> None:
-        self.x = np.full((n, 6), np.nan)
-        self.P = np.tile(np.eye(6) * 1e6, (n, 1, 1))
-        I3, dt = np.eye(3), 1.0
-        self.F = np.block([[I3, dt * I3], [np.zeros((3, 3)), I3]])
-        self.Q = q * np.block([[dt**3 / 3 * I3, dt**2 / 2 * I3], [dt**2 / 2 * I3, dt * I3]])
-
-    def predict(self, idx: np.ndarray) -> None:
-        self.x[idx] = self.x[idx] @ self.F.T
-        self.P[idx] = self.F @ self.P[idx] @ self.F.T + self.Q
-
-    def innovation(self, k: int, z: np.ndarray, R: np.ndarray) -> float:
-        """Squared Mahalanobis distance of measurement ``z`` (3,) with covariance ``R``."""
-        y = z - self.x[k, :3]
-        S = self.P[k, :3, :3] + R
-        return float(y @ np.linalg.solve(S, y))
-
-    def innovations(self, idx: np.ndarray, z: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """Squared Mahalanobis distances (len(idx), len(z)) of measurements z (m, 3), R (m, 3, 3).
-
-        NaN where a measurement is not finite.
-        """
-        y = z[None] - self.x[idx, None, :3]  # (a, m, 3)
-        S = self.P[idx, None, :3, :3] + R[None]
-        ok = np.isfinite(y).all(-1) & np.isfinite(S).all((-1, -2))
-        out = np.full(ok.shape, np.nan)
-        if ok.any():
-            sol = np.linalg.solve(S[ok], y[ok][..., None])[..., 0]
-            out[ok] = np.einsum("ni,ni->n", y[ok], sol)
-        return out
-
-    def update(self, k: int, z: np.ndarray, R: np.ndarray) -> None:
-        S = self.P[k, :3, :3] + R
-        K = np.linalg.solve(S, self.P[k, :3, :]).T  # (6, 3)
-        self.x[k] = self.x[k] + K @ (z - self.x[k, :3])
-        self.P[k] = self.P[k] - K @ self.P[k, :3, :]
-
-    def start(self, k: int, z: np.ndarray, R: np.ndarray, vel_sigma: float) -> None:
-        self.x[k] = np.r_[z, 0.0, 0.0, 0.0]
-        self.P[k] = np.block([[R, np.zeros((3, 3))], [np.zeros((3, 3)), np.eye(3) * vel_sigma**2]])
-
-
 def _candidates(
     views: list[_View], fi: int, cand: np.ndarray, cap: list[np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -438,7 +390,7 @@ def link3d(
     frames = np.unique(np.concatenate([tracks[v]["frame"].to_numpy() for v in names]))
     views = [_View(tracks[v], frames) for v in names]
     # Motion model per frame: acceleration std in mm/frame^2, q = sigma^2 * dt (dt = 1).
-    kf = _Kalman(n_fish, (p["smoother"]["accel_sigma_mm_s2"] / fps**2) ** 2)
+    kf = CVKalman(n_fish, (p["smoother"]["accel_sigma_mm_s2"] / fps**2) ** 2)
     vel_sigma = p["max_speed_mm_s"] / fps
     last = np.full(n_fish, -(10**9))
     last_cand = np.full((n_fish, V), -1)
@@ -1050,7 +1002,7 @@ def fuse(
         measurement, 0 = bridged by the motion prior), ``reproj_px`` (reprojection error
         of the raw measurement), ``id_<view>`` (the 2D id used in each view, -1 if none).
     """
-    from zf3d.smooth import fit_noise, smooth_track, smooth_track_fixed_lag  # the gtsam user
+    from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
 
     p = with_defaults(params)
     if len(group) < 2:
