@@ -1,7 +1,9 @@
 """Throughput of zf3d's 2D tracker against the decoding floor, on the same videos, in one run.
 
-Prints a table: decode-only frames/s (OpenCV, to grey), track2d frames/s (background
-sampling included), their ratio, the ratio with two chunks tracked in two processes
+Prints a table: decode-only frames/s (OpenCV, straight to grey as ``FrameSource`` reads:
+the luma plane where the format allows, :func:`zf3d.io.video._luma_range`; also via BGR,
+the floor of the tables before 2026-12-14), track2d frames/s (background sampling
+included), their ratio (to the first floor), the ratio with two chunks tracked in two processes
 (``chunk_frames`` = half the video, ``workers: 2``), and the peak resident memory of each measurement (each
 runs in its own process so the peaks do not mix). Also the GTSAM smoothing time per 1000
 frames per fish, the smoother-noise fit's, and the wall time of the whole workflow on
@@ -32,7 +34,10 @@ DATA = REPO.parent / "shared" / "data"
 
 DECODE = """
 import json, resource, sys, time
+import zf3d.io.video as video
 from zf3d.io.video import FrameSource
+if sys.argv[2] == "bgr":  # the earlier floor: every frame to BGR, then to grey
+    video._luma_range = lambda *a: None
 src = FrameSource(sys.argv[1]); n = 0; t0 = time.perf_counter()
 for frame in src:
     n += 1
@@ -125,7 +130,8 @@ def main() -> None:
                 videos.append((name, DATA / rel, n))
         rows = []
         for name, path, n in videos:
-            dec = _run(DECODE, path)
+            dec = _run(DECODE, path, "grey")
+            bgr = _run(DECODE, path, "bgr")
             trk = _run(TRACK, path, n, "{}")
             # two chunks in two processes (a chunk starting within SEEK_MIN_GAP frames of
             # the start decodes the frames before it; a later one seeks);
@@ -138,6 +144,7 @@ def main() -> None:
                     name,
                     dec["frames"],
                     dec["fps"],
+                    bgr["fps"],
                     trk["fps"],
                     trk["fps"] / dec["fps"],
                     par["fps"] / dec["fps"],
@@ -152,14 +159,14 @@ def main() -> None:
     lines = [
         f"zf3d throughput, {time.strftime('%Y-%m-%d')}, {sys.platform}, python {sys.version.split()[0]}",
         "",
-        "| video | frames | decode fps | track2d fps | ratio | ratio, 2 workers | decode peak MB "
-        "| track2d peak MB | ids / fish |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| video | frames | decode fps | decode fps, via BGR | track2d fps | ratio "
+        "| ratio, 2 workers | decode peak MB | track2d peak MB | ids / fish |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]:.1f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.0f} "
-            f"| {r[7]:.0f} | {r[8]} / {r[9]} |"
+            f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]:.0f} | {r[4]:.1f} | {r[5]:.2f} | {r[6]:.2f} "
+            f"| {r[7]:.0f} | {r[8]:.0f} | {r[9]} / {r[10]} |"
         )
     lines += [
         "",

@@ -313,5 +313,8 @@ def test_round_arena_of_the_fish100_video():
     video = DATA / "fish100" / "sampleVideo.mp4"
     x, y, r = find_round_arena(estimate_background(FrameSource(video).sample(30)))
     # the wall of its round arena (measured on the shipped background image, by eye and
-    # with the same transform): centre (508, 536), radius 491 px of 1024 x 1024
-    assert np.hypot(x - 508, y - 536) < 5 and abs(r - 491) < 5
+    # with the same transform): centre (508, 536), radius 491 px of 1024 x 1024. The wall
+    # is a band several px wide, and the transform's circle moves within it with the grey
+    # levels: (508.5, 535.5, 490.6) from BGR frames converted to grey, (504, 540, 487.1)
+    # from the luma the video is now read as, (514.5, 543, 487.5) from the shipped JPEG.
+    assert np.hypot(x - 508, y - 536) < 10 and abs(r - 491) < 5

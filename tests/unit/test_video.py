@@ -123,3 +123,35 @@ def test_a_seek_the_timestamps_do_not_confirm_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(video, "SEEK_MIN_GAP", 10)
     monkeypatch.setattr(video, "seek_exact", lambda cap, f: (cap.read(), None)[1])
     assert [_index(f) for f in FrameSource(path).frames(25, 28)] == [25, 26, 27]
+
+
+@pytest.mark.parametrize(
+    "fourcc,ext,mode",
+    [("mp4v", "mp4", "limited"), ("MJPG", "avi", "full"), ("FFV1", "avi", "bgr")],
+)
+def test_a_video_decodes_straight_to_grey_where_its_format_allows(tmp_path, fourcc, ext, mode):
+    import zf3d.io.video as video
+
+    # every grey level, moving: a wrong level table would be off by up to 16 levels
+    ramp = np.tile(np.linspace(0, 255, 64), (48, 1))
+    frames = [np.roll(ramp, 3 * i, axis=1).astype(np.uint8) for i in range(12)]
+    path = tmp_path / f"v.{ext}"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 30, (64, 48))
+    for f in frames:
+        out.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    out.release()
+    src = FrameSource(path)
+    # yuv420p (MPEG-4) is limited-range luma, yuvj420p (MJPEG) full-range, FFV1 here BGRA
+    assert src._luma == (None if mode == "bgr" else mode)
+    assert pickle.loads(pickle.dumps(src))._luma == src._luma  # chunk workers read alike
+    cap = cv2.VideoCapture(str(path))  # the reference: OpenCV's BGR, then grey
+    reference = []
+    while (got := cap.read())[0]:
+        reference.append(cv2.cvtColor(got[1], cv2.COLOR_BGR2GRAY))
+    cap.release()
+    grey = list(src)
+    assert len(grey) == len(reference) == 12
+    for g, r in zip(grey, reference, strict=True):
+        assert g.shape == (48, 64) and g.dtype == np.uint8
+        assert int(cv2.absdiff(g, r).max()) <= video.LUMA_TOLERANCE
+    assert np.array_equal(src.sample(3)[1], grey[6])  # the sample reads the same way

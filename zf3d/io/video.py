@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 from collections.abc import Iterator
@@ -20,6 +21,13 @@ HEADER_SLACK = 2  # frames a container header may overstate its video by (warnin
 HEADER_SLACK_FRACTION = 0.001  # ... or this fraction of them, if more
 PREFETCH_FRAMES = 8  # frames decoded ahead in a thread (OpenCV releases the GIL)
 SEEK_MIN_GAP = 250  # sample(), frames(): seek rather than decode through gaps longer than this
+# Straight to grey: a luma plane read as the frame may differ from OpenCV's BGR -> grey of
+# the same frame by rounding only (at most this many grey levels), else it is not used
+LUMA_TOLERANCE = 2
+# Video luma is mostly "limited range" (16-235); OpenCV's BGR conversion stretches it to
+# 0-255, and so does this table, so thresholds mean the same on either path
+LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255 / 219), 0, 255).astype(np.uint8)
+FULL_RANGE = np.arange(256, dtype=np.uint8)  # luma that is already 0-255 (e.g. yuvj420p)
 
 
 class FrameSource:
@@ -48,6 +56,7 @@ class FrameSource:
         self.offset = 0
         self._header_frames: int | None = None  # a video's frame count from its container
         self._arena: np.ndarray | None = None  # (h, w) uint8, 255 inside; see masked()
+        self._luma: str | None = None  # a video decoded straight to grey: see _luma_range
         if self.path.is_dir():
             self._files = image_files(self.path)
             if not self._files:
@@ -78,6 +87,8 @@ class FrameSource:
             n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
             cap.release()
             self.size = (frame.shape[1], frame.shape[0])
+            self._luma = _luma_range(self.path, _grey(frame))
+            log.debug("%s: luma range %s (None: decoded to BGR)", self.path, self._luma)
             # Container frame counts can be wrong; count by decoding when they look bad.
             if n <= 0:
                 self.n_frames = np.iinfo(np.int64).max  # read to the end to count
@@ -175,16 +186,16 @@ class FrameSource:
                     )
                 yield self._mask(img)
             return
-        cap = cv2.VideoCapture(str(self.path))
+        cap = self._capture()
         try:
             first = None
             if SEEK_MIN_GAP < start < stop:
                 first = seek_exact(cap, start)
                 if first is None:  # the refused seek may have moved the capture: reopen
                     cap.release()
-                    cap = cv2.VideoCapture(str(self.path))
+                    cap = self._capture()
             if first is not None:
-                yield self._mask(_grey(first))
+                yield self._mask(self._grey(first))
                 start += 1
             else:
                 for i in range(start):
@@ -196,9 +207,21 @@ class FrameSource:
                 if not ok:
                     self._ended_early(i)
                     return
-                yield self._mask(_grey(frame))
+                yield self._mask(self._grey(frame))
         finally:
             cap.release()
+
+    def _capture(self) -> cv2.VideoCapture:
+        """The video opened for reading, decoding to grey where :func:`_luma_range` allows."""
+        if self._luma is None:
+            return cv2.VideoCapture(str(self.path))
+        return _LumaCapture(self.path)
+
+    def _grey(self, frame: np.ndarray) -> np.ndarray:
+        """A frame read by :meth:`_capture` as (height, width) uint8 grey levels."""
+        if self._luma is None:
+            return _grey(frame)
+        return frame if self._luma == "full" else cv2.LUT(frame, LIMITED_TO_FULL)
 
     def _ended_early(self, decoded: int) -> None:
         """Decoding stopped after ``decoded`` frames of the file, before its header's count.
@@ -226,7 +249,7 @@ class FrameSource:
         if self._files is not None:
             return np.stack([self._mask(self._read_image(self._files[i])) for i in sorted(wanted)])
         out = []
-        cap = cv2.VideoCapture(str(self.path))
+        cap = self._capture()
         try:
             pos = 0  # index of the next frame the capture returns
             for i in sorted(wanted):
@@ -240,7 +263,7 @@ class FrameSource:
                 if not ok:
                     break
                 pos += 1
-                out.append(self._mask(_grey(frame)))
+                out.append(self._mask(self._grey(frame)))
         finally:
             cap.release()
         if not out:
@@ -251,6 +274,74 @@ class FrameSource:
 def _grey(frame: np.ndarray) -> np.ndarray:
     """A decoded frame as (height, width) uint8."""
     return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+
+
+@contextlib.contextmanager
+def _quiet_opencv():
+    """OpenCV's warnings off (it warns that BGR conversion is off, each time it opens)."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+
+
+class _LumaCapture:
+    """A ``cv2.VideoCapture`` with BGR conversion off, quiet about it.
+
+    OpenCV warns when such a capture opens and once while it reads; both are the intended
+    use here (:func:`_luma_range` checked the format), so both are silenced.
+    """
+
+    def __init__(self, path: Path) -> None:
+        with _quiet_opencv():
+            self._cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_CONVERT_RGB, 0])
+
+    def read(self):
+        with _quiet_opencv():
+            return self._cap.read()
+
+    def __getattr__(self, name):  # grab, set, get, isOpened, release
+        return getattr(self._cap, name)
+
+
+def _luma_range(path: Path, grey: np.ndarray) -> str | None:
+    """Whether a video can be decoded straight to grey, and its luma's range if so.
+
+    OpenCV's FFmpeg backend converts every decoded frame from the codec's YUV to BGR, and
+    the BGR image is then converted to grey: decoding alone runs 1.15-1.5 times faster
+    without (synthetic 1280 x 1024 MPEG-4, fish100's H.264, idtracker.ai's AVI). With
+    ``CAP_PROP_CONVERT_RGB`` off it returns the codec's own first plane, which for 8-bit
+    YUV is the luma: the grey image, before the stretch to 0-255. Whether that
+    holds is checked on the first frame, against ``grey`` (OpenCV's BGR -> grey of it):
+    the plane must have its size, and equal it within :data:`LUMA_TOLERANCE` levels after
+    :data:`LIMITED_TO_FULL` (limited range) or unchanged (full range).
+
+    Parameters
+    ----------
+    path : Path
+        The video file.
+    grey : ndarray, shape (height, width), uint8
+        Its first frame, decoded to BGR and converted to grey.
+
+    Returns
+    -------
+    {"limited", "full"} or None
+        The luma's range ("limited": grey = :data:`LIMITED_TO_FULL` of it), or None:
+        decode to BGR (another pixel format, e.g. RGB, 10-bit or palette video).
+    """
+    cap = _LumaCapture(path)
+    try:
+        ok, plane = cap.read() if cap.isOpened() else (False, None)
+    finally:
+        cap.release()
+    if not ok or plane.shape != grey.shape or plane.dtype != np.uint8:
+        return None
+    for name, table in (("limited", LIMITED_TO_FULL), ("full", FULL_RANGE)):
+        if int(cv2.absdiff(cv2.LUT(plane, table), grey).max()) <= LUMA_TOLERANCE:
+            return name
+    return None
 
 
 def seek_exact(cap, frame: int) -> np.ndarray | None:
