@@ -8,7 +8,9 @@ identities) and looks at the stitch inside ``relink``: its tracklets (runs of a 
 in a view) get the truth fish that most of their rows match (3D, Hungarian per frame, 10 mm);
 a link, two tracklets that follow each other in one output chain, is wrong if their truth
 fish differ. Rows outside tracklets (the interactions) are counted too: how many go to a
-chain of another fish. Prints a Markdown table.
+chain of another fish, judged against the fish of the chain's tracklets on either side of
+the interaction (rows in the gap of a wrong link, where the two sides differ, are counted
+apart). Prints a Markdown table.
 
 With ``--zef-seeds 0,1,2`` it judges the 3D-ZeF sequences of ``../shared/data/3dzef``
 instead, from their head points degraded as in ``benchmarks/zef_degraded.py`` (its default
@@ -130,12 +132,18 @@ def judge(name: str, decisions: tuple | None, gt: pd.DataFrame) -> dict:
         f"(fish {int(fb[k])})"
         for k in np.flatnonzero(wrong)
     ]
-    # rows in interactions: the chain's fish (the truth most of its tracklet rows match)
-    # against the row's; rows of chains without such rows are not judged
-    chain_fish = in_tl.groupby("id")["t"].agg(_majority)
-    gap = known[known["lab"] < 0]
-    gap = gap[gap["id"].isin(chain_fish.index)]
-    gap_wrong = gap["id"].map(chain_fish).to_numpy() != gap["t"].to_numpy()
+    # rows in interactions, against the fish of the chain's tracklets on either side (the
+    # one side before the first tracklet or after the last): where both sides are one
+    # fish, a row of another fish was given to the wrong chain; in the gap of a wrong link
+    # it cannot be judged (counted apart)
+    side = rows.assign(f=rows["lab"].map(fish_of)).sort_values(["id", "frame"], kind="stable")
+    before = side.groupby("id")["f"].ffill()
+    after = side.groupby("id")["f"].bfill()
+    gap = (side["lab"] < 0) & (side["t"] >= 0) & (before.notna() | after.notna())
+    ref_b, ref_a = before.fillna(after)[gap], after.fillna(before)[gap]
+    t_gap = side.loc[gap, "t"]
+    on_wrong_link = (ref_b != ref_a).to_numpy()
+    gap_wrong = (~on_wrong_link) & (t_gap != ref_b).to_numpy()
     return {
         "recording": name,
         "tracklets": int(len(fish_of)),
@@ -143,8 +151,9 @@ def judge(name: str, decisions: tuple | None, gt: pd.DataFrame) -> dict:
         "links": int(judged.sum()),
         "wrong": int(wrong.sum()),
         "rows": int(len(known)),
-        "gap_rows": int(len(gap)),
+        "gap_rows": int(gap.sum()),
         "gap_wrong": int(gap_wrong.sum()),
+        "gap_on_wrong_links": int(on_wrong_link.sum()),
         "wrong_links": listed,
     }
 
@@ -254,19 +263,25 @@ def _print_table(res: list[dict], command: str, params: dict) -> None:
     )
     print(
         "| recording | tracklets | purity | links | wrong links "
-        "| interaction rows (of rows matched to a fish) | of them wrong |"
+        "| interaction rows (of rows matched to a fish) | of them another fish's "
+        "| in wrong links' gaps |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in res:
         if not r["tracklets"]:
-            print(f"| {r['recording']} | 0 | | | | | |")
+            print(f"| {r['recording']} | 0 | | | | | | |")
             continue
         print(
             f"| {r['recording']} | {r['tracklets']} | {r['purity']:.3f} | {r['links']} | "
-            f"{r['wrong']} | {r['gap_rows']} of {r['rows']} | {r['gap_wrong']} |"
+            f"{r['wrong']} | {r['gap_rows']} of {r['rows']} | {r['gap_wrong']} "
+            f"| {r['gap_on_wrong_links']} |"
         )
-    tot = {k: sum(r.get(k, 0) for r in res) for k in ("links", "wrong", "gap_rows", "gap_wrong")}
-    print(f"| all | | | {tot['links']} | {tot['wrong']} | {tot['gap_rows']} | {tot['gap_wrong']} |")
+    keys = ("links", "wrong", "gap_rows", "gap_wrong", "gap_on_wrong_links")
+    tot = {k: sum(r.get(k, 0) for r in res) for k in keys}
+    print(
+        f"| all | | | {tot['links']} | {tot['wrong']} | {tot['gap_rows']} | {tot['gap_wrong']} "
+        f"| {tot['gap_on_wrong_links']} |"
+    )
 
 
 if __name__ == "__main__":
