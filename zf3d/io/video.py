@@ -279,6 +279,7 @@ def _grey(frame: np.ndarray) -> np.ndarray:
 @contextlib.contextmanager
 def _quiet_opencv():
     """OpenCV's warnings off (it warns that BGR conversion is off, each time it opens)."""
+    # the level is the process's: a read in another thread meanwhile is quiet too
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
     try:
