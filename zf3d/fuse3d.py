@@ -24,7 +24,10 @@ keep separate particle-filter estimates). Identities live in 3D:
    explain several tracks, as one detection standing for merged fish (``shared``); a
    track left next to another without a measurement of its own is a *shadow* and
    re-starts on a pairing no track explains (``shadow_mm``).
-3. :func:`relink` re-decides identities across interactions offline (the 3D analogue of
+3. :func:`repair_pairings` undoes, offline, the 2D identity swaps of one view that
+   link3d carried into its pairings where fish only passed each other in that view's
+   image (the triangulation residual after the encounter tells).
+4. :func:`relink` re-decides identities across interactions offline (the 3D analogue of
    :func:`zf3d.stitch.stitch`), then :func:`fuse` smooths every track with
    :func:`zf3d.smooth.smooth_track`.
 """
@@ -54,6 +57,8 @@ DEFAULTS = {
     "relink": True,
     "reproj_gate_px": 12.0,
     "pairing_gate": 3.0,
+    "repair_px": 15.0,
+    "repair_margin": 10.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
     "single_view": False,
@@ -76,6 +81,7 @@ DEFAULTS = {
 }
 _BIG = 1e6
 MERGED_CONTINUITY_FISH = 2  # merged_continuity: the smallest merge holds at most this many fish
+REPAIR_WINDOW = 90  # repair_pairings: frames after an encounter that decide a swap
 MAX_SHARE = 4  # most tracks one unlinked detection may explain (bounds the assignment size)
 LENGTH_BLOCK_S = 1.5  # body_lengths: the steadiness is measured in blocks this long, s
 LENGTH_MAX_SPREAD = 0.1  # body_lengths: a view whose lengths vary more (relative) is not used
@@ -639,6 +645,153 @@ def link3d(
     return out.sort_values(["frame", "id"]).reset_index(drop=True)
 
 
+def repair_pairings(
+    group: CameraGroup, linked: pd.DataFrame, tracks: dict[str, pd.DataFrame], p: dict
+) -> tuple[pd.DataFrame, int]:
+    """Undo 2D identity swaps that link3d carried into its cross-view pairings.
+
+    Where two 3D tracks' candidates in one view come within ``repair_px`` of each other
+    while they stay apart in every other view, the fish only pass each other in that
+    view's image, and its 2D tracker may have swapped them there. Link3d then pairs each
+    track's other views with the other fish's candidate in this one: a ghost point whose
+    rays meet only roughly (e.g. the top view's y with the front view's x and z). The
+    motion cannot tell (both fish move smoothly), the geometry can once the fish differ in
+    the shared coordinate. So from the closest approach on, for as long as link3d kept both
+    tracks' 2D ids in that view, the two tracks' candidates there are swapped when that
+    lowers their summed triangulation residual (chi-square, the sigmas of
+    :func:`weighted_points`) over the :data:`REPAIR_WINDOW` frames after the encounter by
+    more than ``repair_margin``. Events are taken in time order, each on the candidates as
+    the earlier ones left them.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    linked : DataFrame
+        Output of :func:`link3d`.
+    tracks : dict of str to DataFrame
+        The 2D tracks per view (all linked: a 2D id per row).
+    p : dict
+        ``repair_px``, ``repair_margin``, ``sigma_isolated_px``, ``sigma_merged_px``.
+
+    Returns
+    -------
+    DataFrame
+        ``linked`` with swapped candidates and their points re-triangulated.
+    int
+        Number of swaps.
+    """
+    names = group.names
+    V = len(names)
+    frames = np.unique(linked["frame"].to_numpy())
+    views = [_View(tracks[v], frames) for v in names]
+    if p["repair_px"] <= 0 or not all(vw.linked for vw in views) or V < 2:
+        return linked, 0
+    ids = np.unique(linked["id"].to_numpy())
+    n = len(ids)
+    fpos = np.searchsorted(frames, linked["frame"].to_numpy())
+    kpos = np.searchsorted(ids, linked["id"].to_numpy())
+    row = np.full((len(frames), n), -1)
+    row[fpos, kpos] = np.arange(len(linked))
+    cand = np.full((len(frames), n, V), -1)
+    for v, (name, vw) in enumerate(zip(names, views, strict=True)):
+        ids_v = linked[f"id_{name}"].to_numpy()
+        cand[fpos, kpos, v] = np.where(np.isin(ids_v, vw.ids), np.searchsorted(vw.ids, ids_v), -1)
+
+    def points(fr: np.ndarray, c: np.ndarray) -> tuple:
+        """weighted_points of candidate columns ``c`` (len(fr), V) in frames ``fr``, and
+        the residual chi-square per frame (NaN with fewer than two views)."""
+        pix = np.stack([views[v].xy[fr, np.maximum(c[:, v], 0)] for v in range(V)])
+        pix[(c < 0).T] = np.nan
+        mer = np.stack([views[v].merged[fr, np.maximum(c[:, v], 0)] for v in range(V)])
+        pts, cov, rep = weighted_points(group, pix, mer, p)
+        sig = np.where(mer, p["sigma_merged_px"], p["sigma_isolated_px"])
+        chi2 = np.where((c >= 0).sum(axis=1) >= 2, np.nansum((rep / sig) ** 2, axis=0), np.nan)
+        return pts, cov, rep, chi2
+
+    fidx = np.arange(len(frames))[:, None]
+    xy = [  # (F, n, 2) per view: each track's candidate, px
+        np.where(
+            (cand[..., u] >= 0)[..., None], views[u].xy[fidx, np.maximum(cand[..., u], 0)], np.nan
+        ).astype(np.float32)
+        for u in range(V)
+    ]
+
+    def spread(u: int) -> np.ndarray:  # (F, n, n): distances between the tracks' candidates
+        return np.linalg.norm(xy[u][:, :, None] - xy[u][:, None, :], axis=-1)
+
+    swaps = 0
+    changed = np.zeros(len(linked), bool)
+    for v in range(V):
+        d = spread(v)
+        close = d < p["repair_px"]
+        for u in range(V):
+            if u != v:
+                close &= spread(u) > p["repair_px"]
+        events = []
+        for a in range(n):
+            for b in range(a + 1, n):
+                run = close[:, a, b]
+                if not run.any():
+                    continue
+                edges = np.flatnonzero(np.diff(np.r_[0, run.astype(int), 0]))
+                for s, e in zip(edges[::2], edges[1::2], strict=True):
+                    events.append((s + int(np.argmin(d[s:e, a, b])), e, a, b))
+        events.sort()
+        for t0, t1, a, b in events:
+            if t1 >= len(frames):
+                continue
+            # link3d carried the pairing it had after the encounter as long as it kept
+            # both tracks' 2D ids in this view: a swap holds that far
+            ida, idb = cand[t1, a, v], cand[t1, b, v]
+            ca_v, cb_v = cand[t1:, a, v], cand[t1:, b, v]
+            stop = np.flatnonzero(((ca_v >= 0) & (ca_v != ida)) | ((cb_v >= 0) & (cb_v != idb)))
+            end = t1 + (int(stop[0]) if len(stop) else len(frames) - t1)
+            span = np.arange(t0, end)
+            span = span[(cand[span, a, v] >= 0) & (cand[span, b, v] >= 0)]
+            fr = span[span < t1 + REPAIR_WINDOW]
+            if len(fr) < 2:
+                continue
+            ca, cb = cand[fr, a].copy(), cand[fr, b].copy()
+            keep = np.nansum(points(fr, ca)[3]) + np.nansum(points(fr, cb)[3])
+            sa, sb = ca.copy(), cb.copy()
+            sa[:, v], sb[:, v] = cb[:, v], ca[:, v]
+            swap = np.nansum(points(fr, sa)[3]) + np.nansum(points(fr, sb)[3])
+            if keep - swap > p["repair_margin"]:
+                fr = span
+                cand[fr, a, v], cand[fr, b, v] = cand[fr, b, v], cand[fr, a, v].copy()
+                changed[row[fr, a][row[fr, a] >= 0]] = True
+                changed[row[fr, b][row[fr, b] >= 0]] = True
+                swaps += 1
+                log.debug(
+                    "repair: view %s, tracks %d/%d, frames %d-%d: chi2 %.0f -> %.0f",
+                    names[v],
+                    ids[a],
+                    ids[b],
+                    frames[fr[0]],
+                    frames[fr[-1]],
+                    keep,
+                    swap,
+                )
+    if not swaps:
+        return linked, 0
+    out = linked.copy()
+    r = np.flatnonzero(changed)
+    c = cand[fpos[r], kpos[r]]
+    pts, cov, rep, _ = points(fpos[r], c)
+    ok = np.isfinite(pts).all(axis=1)
+    r, c, pts, cov, rep = r[ok], c[ok], pts[ok], cov[ok], rep[:, ok]
+    cols = out.columns
+    out.iloc[r, [cols.get_loc(k) for k in ("x", "y", "z")]] = pts
+    for name, (i, j) in COV_COLUMNS.items():
+        out.iloc[r, cols.get_loc(name)] = cov[:, i, j]
+    out.iloc[r, cols.get_loc("reproj_px")] = np.nanmean(rep, axis=0)
+    for v, (name, vw) in enumerate(zip(names, views, strict=True)):
+        out.iloc[r, cols.get_loc(f"id_{name}")] = np.where(
+            c[:, v] >= 0, vw.ids[np.maximum(c[:, v], 0)], -1
+        )
+    return out, swaps
+
+
 def _nearest_other(table: pd.DataFrame) -> np.ndarray:
     """Per row, the 3D distance (mm) to the nearest other track in the same frame (inf if none)."""
     out = np.full(len(table), np.inf)
@@ -1011,6 +1164,9 @@ def fuse(
     if missing:
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
     linked = link3d(group, tracks, n_fish, fps, p)
+    linked, n_swaps = repair_pairings(group, linked, tracks, p)
+    if n_swaps:
+        log.info("repair: %d cross-view pairings swapped back", n_swaps)
     if p["relink"]:
         cams = group if p["appearance"] else None
         linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams, fps)

@@ -585,3 +585,102 @@ def test_relink_gives_no_bonus_to_the_linkers_own_links_without_2d_identities():
     # and the motion undoes the swap
     unlinked = {v: g.assign(id=-1) for v, g in tracks.items()}
     assert same_fish_before_and_after(relink(linked, unlinked, near_mm=10.0))
+
+
+def _crossing_in_top_view(group, spread_mm: float, swapped: bool, seed: int = 0):
+    """Two fish 60 mm apart in depth pass each other in the top image at frame 40; after
+    it they drift apart in x by ``spread_mm`` per frame. Returns the truth (2, n, 3), the 2D
+    tracks (front ids always right; top ids exchanged from frame 40 if ``swapped``) and the
+    linked table link3d makes when it carries the top view's 2D ids through."""
+    from zf3d.fuse3d import weighted_points
+
+    rng = np.random.default_rng(seed)
+    n = 100
+    t = np.arange(n, dtype=float)
+    after = np.maximum(t - 40, 0)
+    P = np.stack(
+        [
+            np.stack([spread_mm / 2 * after, -40 + t, 540 + 0 * t], 1),
+            np.stack([-spread_mm / 2 * after, 40 - t, 600 + 0 * t], 1),
+        ]
+    )
+    rows = {"top": [], "front": []}
+    px = {v: np.stack([group[v].project(P[i]) for i in range(2)]) for v in rows}
+    for v in rows:
+        px[v] += rng.normal(0, 0.3, px[v].shape)
+        for f in range(n):
+            for i in range(2):
+                tid = 1 - i if (v == "top" and swapped and f >= 40) else i
+                nib = 2 if (v == "top" and 34 <= f < 46) else 1
+                rows[v].append(
+                    {
+                        "frame": f,
+                        "id": tid,
+                        "x": px[v][i, f, 0],
+                        "y": px[v][i, f, 1],
+                        "n_in_blob": nib,
+                    }
+                )
+    tracks = {v: pd.DataFrame(r) for v, r in rows.items()}
+    # link3d's table: track k pairs front id k with top id k in every frame
+    out = []
+    for k in range(2):
+        pix = np.stack(
+            [
+                tracks[v][tracks[v]["id"] == k].sort_values("frame")[["x", "y"]].to_numpy()
+                for v in ("top", "front")
+            ]
+        )
+        mer = np.stack(
+            [
+                tracks[v][tracks[v]["id"] == k].sort_values("frame")["n_in_blob"].to_numpy() > 1
+                for v in ("top", "front")
+            ]
+        )
+        pts, cov, rep = weighted_points(
+            group, pix, mer, {"sigma_isolated_px": 1.0, "sigma_merged_px": 8.0}
+        )
+        df = pd.DataFrame(
+            {"frame": np.arange(n), "id": k, "x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}
+        )
+        for name, (i, j) in {
+            "cov_xx": (0, 0),
+            "cov_xy": (0, 1),
+            "cov_xz": (0, 2),
+            "cov_yy": (1, 1),
+            "cov_yz": (1, 2),
+            "cov_zz": (2, 2),
+        }.items():
+            df[name] = cov[:, i, j]
+        df = df.assign(
+            n_views=2, reproj_px=np.nanmean(rep, axis=0), shared=False, id_top=k, id_front=k
+        )
+        out.append(df)
+    return P, tracks, pd.concat(out, ignore_index=True)
+
+
+@pytest.mark.parametrize(
+    ("spread_mm", "swapped", "swaps"),
+    [(0.5, True, 1), (0.0, True, 0), (0.5, False, 0)],
+    ids=["ghost-after-the-crossing", "no-evidence", "right-already"],
+)
+def test_repair_swaps_back_a_2d_swap_carried_into_the_pairings(
+    stereo_group, spread_mm, swapped, swaps
+):
+    from zf3d.fuse3d import repair_pairings, with_defaults
+
+    P, tracks, linked = _crossing_in_top_view(stereo_group, spread_mm, swapped)
+    out, n = repair_pairings(stereo_group, linked, tracks, with_defaults({}))
+    assert n == swaps
+    late = out[out["frame"] >= 50].sort_values(["id", "frame"])
+    for k in range(2):  # each track (front id k) ends on fish k, in 3D, whatever the top ids
+        xyz = late[late["id"] == k][["x", "y", "z"]].to_numpy()
+        err = np.linalg.norm(xyz - P[k, 50:], axis=1)
+        if spread_mm > 0:
+            assert np.median(err) < 1.0, f"track {k}: {np.median(err):.1f} mm"
+    if swaps:
+        assert (late[late["id"] == 0]["id_top"] == 1).all()
+    else:
+        pd.testing.assert_frame_equal(out, linked)
+    off, n = repair_pairings(stereo_group, linked, tracks, with_defaults({"repair_px": 0}))
+    assert n == 0 and off is linked
