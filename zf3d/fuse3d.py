@@ -716,26 +716,25 @@ def repair_pairings(
         for u in range(V)
     ]
 
-    def spread(u: int) -> np.ndarray:  # (F, n, n): distances between the tracks' candidates
-        return np.linalg.norm(xy[u][:, :, None] - xy[u][:, None, :], axis=-1)
+    def gap(u: int, a: int, b: int) -> np.ndarray:  # (F,): tracks a, b's candidates apart, px
+        return np.linalg.norm(xy[u][:, a] - xy[u][:, b], axis=-1)
 
     swaps = 0
     changed = np.zeros(len(linked), bool)
     for v in range(V):
-        d = spread(v)
-        close = d < p["repair_px"]
-        for u in range(V):
-            if u != v:
-                close &= spread(u) > p["repair_px"]
-        events = []
+        events = []  # (closest approach, end of the encounter, a, b), pair by pair: O(F n) memory
         for a in range(n):
             for b in range(a + 1, n):
-                run = close[:, a, b]
+                d = gap(v, a, b)
+                run = d < p["repair_px"]
+                for u in range(V):
+                    if u != v:
+                        run &= gap(u, a, b) > p["repair_px"]
                 if not run.any():
                     continue
                 edges = np.flatnonzero(np.diff(np.r_[0, run.astype(int), 0]))
                 for s, e in zip(edges[::2], edges[1::2], strict=True):
-                    events.append((s + int(np.argmin(d[s:e, a, b])), e, a, b))
+                    events.append((s + int(np.argmin(d[s:e])), e, a, b))
         events.sort()
         for t0, t1, a, b in events:
             if t1 >= len(frames):
