@@ -6,7 +6,7 @@ import pytest
 
 from zf3d.evaluate import evaluate
 from zf3d.fuse3d import associate, fuse, link3d
-from zf3d.io.tables import covariance_matrices
+from zf3d.io.tables import covariance_columns, covariance_matrices
 
 
 def _scene(stereo_group, n_fish=4, n_frames=90, seed=0):
@@ -643,15 +643,7 @@ def _crossing_in_top_view(group, spread_mm: float, swapped: bool, seed: int = 0)
         df = pd.DataFrame(
             {"frame": np.arange(n), "id": k, "x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}
         )
-        for name, (i, j) in {
-            "cov_xx": (0, 0),
-            "cov_xy": (0, 1),
-            "cov_xz": (0, 2),
-            "cov_yy": (1, 1),
-            "cov_yz": (1, 2),
-            "cov_zz": (2, 2),
-        }.items():
-            df[name] = cov[:, i, j]
+        df = df.assign(**covariance_columns(cov))
         df = df.assign(
             n_views=2, reproj_px=np.nanmean(rep, axis=0), shared=False, id_top=k, id_front=k
         )
