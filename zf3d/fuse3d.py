@@ -57,7 +57,7 @@ DEFAULTS = {
     "relink": True,
     "reproj_gate_px": 12.0,
     "pairing_gate": 3.0,
-    "repair_px": 15.0,
+    "repair_px": 20.0,
     "repair_margin": 10.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
