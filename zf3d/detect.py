@@ -682,3 +682,82 @@ def split_blobs(
     if not changed:
         return labels, blobs
     return labels, blob_table(labels, k)
+
+
+def detect_frame(
+    frame: np.ndarray,
+    background: np.ndarray,
+    polarity: str,
+    threshold: float,
+    min_area: int,
+    max_foreground: float,
+) -> tuple[np.ndarray, np.ndarray, BlobTable, bool]:
+    """One frame's blobs against the background (the detection step of the 2D tracker).
+
+    Parameters
+    ----------
+    frame, background : ndarray, shape (h, w), uint8
+    polarity : str
+        ``dark`` or ``bright`` fish.
+    threshold : float
+        Grey levels.
+    min_area : int
+        px.
+    max_foreground : float
+        A frame with a larger share of foreground pixels (a dropped, flashed or shaken
+        frame, not fish) is taken as empty.
+
+    Returns
+    -------
+    diff : ndarray, shape (h, w), uint8
+        The contrast image.
+    labels, blobs
+        As :func:`find_blobs`.
+    odd : bool
+        The frame was taken as empty.
+    """
+    diff = contrast(frame, background, polarity)
+    mask = mask_from_contrast(diff, threshold)
+    odd = bool(np.count_nonzero(mask) > max_foreground * mask.size)
+    if odd:
+        mask[:] = False
+    labels, blobs = find_blobs(mask, min_area)
+    return diff, labels, blobs, odd
+
+
+def pack_labels(labels: np.ndarray, blobs: BlobTable) -> tuple:
+    """A label image as its blobs' bounding-box crops (small, to send between processes).
+
+    Every labelled pixel lies in its blob's box (``x0, y0, x1, y1``, end exclusive), so
+    :func:`unpack_labels` rebuilds the image exactly.
+
+    Returns
+    -------
+    tuple
+        ``(shape, boxes, crops)``: (h, w); ndarray (k, 4) int64; list of k int32 arrays.
+    """
+    if len(blobs):
+        boxes = np.column_stack([np.asarray(blobs[c], np.int64) for c in ("x0", "y0", "x1", "y1")])
+    else:
+        boxes = np.zeros((0, 4), np.int64)
+    crops = [labels[y0:y1, x0:x1].copy() for x0, y0, x1, y1 in boxes]
+    return labels.shape, boxes, crops
+
+
+def unpack_labels(packed: tuple) -> np.ndarray:
+    """The label image of :func:`pack_labels`' output, shape (h, w), int32."""
+    shape, boxes, crops = packed
+    labels = np.zeros(shape, np.int32)
+    for (x0, y0, x1, y1), crop in zip(boxes, crops, strict=True):
+        labels[y0:y1, x0:x1] = crop  # overlapping boxes hold the same pixels
+    return labels
+
+
+def detect_frames(frames, background, polarity, threshold, min_area, max_foreground):
+    """:func:`detect_frame` over an iterable of frames, for a child process
+    (:func:`zf3d.threads.prefetch_process`): yields ``(packed labels, blobs, odd)``."""
+    for frame in frames:
+        _, labels, blobs, odd = detect_frame(
+            frame, background, polarity, threshold, min_area, max_foreground
+        )
+        yield pack_labels(labels, blobs), blobs, odd

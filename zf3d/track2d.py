@@ -46,13 +46,17 @@ from zf3d.detect import (
     BlobTable,
     blob_table,
     contrast,
+    detect_frame,
+    detect_frames,
     estimate_background,
     find_blobs,
     mask_from_contrast,
     polarity,
     split_blobs,
+    unpack_labels,
 )
 from zf3d.errors import Zf3dError
+from zf3d.io.video import FrameSource
 from zf3d.kernels import (
     ellipse_cover_counts,
     ellipse_labels,
@@ -60,7 +64,7 @@ from zf3d.kernels import (
     label_fractions,
     point_boxes,
 )
-from zf3d.threads import prefetch
+from zf3d.threads import prefetch, prefetch_process
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +87,7 @@ DEFAULTS: dict = {
     "chunk_frames": 0,
     "chunk_overlap": 300,
     "workers": 1,
+    "detect_process": True,
     "chunk_jobs": False,  # the workflow: one Snakemake job per chunk (zf3d.workflow.Target)
     "fit_motion": False,
     "per_fish": {},
@@ -176,6 +181,7 @@ def params_with_defaults(params: dict | None) -> dict:
         ("chunk_frames", int(p["chunk_frames"]) >= 0, "an integer >= 0 (0: no chunks)"),
         ("chunk_overlap", int(p["chunk_overlap"]) >= 1, "an integer >= 1"),
         ("workers", int(p["workers"]) >= 1, "an integer >= 1"),
+        ("detect_process", isinstance(p["detect_process"], bool), "true or false"),
         ("fit_motion", isinstance(p["fit_motion"], bool), "true or false"),
         ("stitch", isinstance(p["stitch"], dict), "a mapping (enabled, max_gap_frames, pf_bonus)"),
         ("per_fish", isinstance(p["per_fish"], dict), "a mapping fish id -> motion keys"),
@@ -1396,8 +1402,10 @@ def track(
 
     Parameters
     ----------
-    frames : iterable of ndarray, each (h, w) uint8
-        Frames in order; frame numbers count from ``first_frame``.
+    frames : iterable of ndarray, each (h, w) uint8, or FrameSource
+        Frames in order; frame numbers count from ``first_frame``. A
+        :class:`~zf3d.io.video.FrameSource` with a ``background`` is read and its blobs
+        detected in a child process (``detect_process``), a few frames ahead.
     n_fish : int
         Number of fish; identities 0..n_fish-1.
     params : dict
@@ -1452,13 +1460,11 @@ def track(
         if pol == "auto":
             pol = polarity(frame, background)
             log.info("fish polarity: %s", pol)
-        diff = contrast(frame, background, pol)
-        mask = mask_from_contrast(diff, p["threshold"])
-        if np.count_nonzero(mask) > MAX_FOREGROUND * mask.size:
-            # a dropped (black), flashed or shaken frame, not fish: nothing observed
+        diff, labels, blobs, odd = detect_frame(
+            frame, background, pol, p["threshold"], p["min_area_px"], MAX_FOREGROUND
+        )
+        if odd:  # a dropped (black), flashed or shaken frame, not fish: nothing observed
             odd_frames.append(t)
-            mask[:] = False
-        labels, blobs = find_blobs(mask, p["min_area_px"])
         if p["split_blobs"] and len(blobs):
             single = tracker.area_ref if tracker.initialised else float(np.median(blobs["area"]))
             labels, blobs = split_blobs(
@@ -1466,12 +1472,25 @@ def track(
             )
         return labels, blobs
 
+    def from_child(items) -> Iterator[tuple[np.ndarray, BlobTable]]:
+        for t, (packed, blobs, odd) in enumerate(items):
+            if odd:
+                odd_frames.append(t)
+            yield unpack_labels(packed), blobs
+
     odd_frames: list[int] = []
-    observations = (detect(t, f) for t, f in enumerate(frames))
-    if not p["split_blobs"] or tracker.single is not None:
-        # detection does not depend on the filter's state: it runs a few frames ahead in
-        # its own thread, on the second core, while the filter works
-        observations = prefetch(observations, DETECT_AHEAD)
+    # Detection does not depend on the filter's state (unless blobs are split by the
+    # filter's area estimate): it runs a few frames ahead while the filter works. Frames
+    # of a video file are read and detected in a child process (no interpreter lock
+    # shared with the filter); other frames in a thread.
+    ahead = not p["split_blobs"] or tracker.single is not None
+    if ahead and p["detect_process"] and isinstance(frames, FrameSource) and pol != "auto":
+        args = (frames, background, pol, p["threshold"], p["min_area_px"], MAX_FOREGROUND)
+        observations = from_child(prefetch_process(detect_frames, args, DETECT_AHEAD))
+    else:
+        observations = (detect(t, f) for t, f in enumerate(frames))
+        if ahead:
+            observations = prefetch(observations, DETECT_AHEAD)
     df = _run(tracker, observations, p, n_frames, first_frame)
     if odd_frames:
         log.warning(
@@ -1789,7 +1808,7 @@ def track_source(source, n_fish: int, params: dict) -> pd.DataFrame:
     spans = chunk_spans(n, int(p["chunk_frames"]), int(p["chunk_overlap"]))
     if len(spans) == 1:
         rng = np.random.default_rng(int(p["seed"]))
-        return track(iter(source), n_fish, p, rng, background, n, single=single)
+        return track(source, n_fish, p, rng, background, n, single=single)
     jobs = [_chunk_job(source, spans, k, n_fish, p, background, single) for k in range(len(spans))]
     log.info(
         "%s: %d frames in %d chunks of about %d frames, %d worker(s)",
@@ -1949,7 +1968,7 @@ def _track_chunk(job: tuple) -> pd.DataFrame:
     src, start, stop, n_fish, p, background, single = job
     rng = np.random.default_rng(int(p["seed"]))
     df = track(
-        src.frames(start, stop),
+        src.window(start, stop),
         n_fish,
         p,
         rng,

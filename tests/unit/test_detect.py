@@ -318,3 +318,21 @@ def test_round_arena_of_the_fish100_video():
     # levels: (508.5, 535.5, 490.6) from BGR frames converted to grey, (504, 540, 487.1)
     # from the luma the video is now read as, (514.5, 543, 487.5) from the shipped JPEG.
     assert np.hypot(x - 508, y - 536) < 10 and abs(r - 491) < 5
+
+
+def test_blob_crops_rebuild_the_label_image_exactly():
+    """pack_labels / unpack_labels (labels sent between processes as blob boxes)."""
+    from zf3d.detect import find_blobs, pack_labels, unpack_labels
+
+    rng = np.random.default_rng(3)
+    mask = np.zeros((120, 160), bool)
+    for _ in range(12):  # overlapping boxes, touching and tiny blobs
+        x, y = rng.integers(0, 150), rng.integers(0, 110)
+        w, h = rng.integers(1, 30), rng.integers(1, 20)
+        mask[y : y + h, x : x + w] = True
+    mask[rng.random(mask.shape) < 0.02] = True  # specks below min_area are dropped
+    labels, blobs = find_blobs(mask, 3)
+    assert len(blobs) > 3
+    np.testing.assert_array_equal(unpack_labels(pack_labels(labels, blobs)), labels)
+    empty, none = find_blobs(np.zeros((10, 10), bool), 3)
+    np.testing.assert_array_equal(unpack_labels(pack_labels(empty, none)), empty)

@@ -386,6 +386,34 @@ def test_detection_ahead_in_a_thread_leaves_the_tracks_unchanged(monkeypatch):
     assert ahead == [], "split_blobs reads the filter's area estimate: no detection ahead"
 
 
+def test_detection_in_a_child_process_leaves_the_tracks_unchanged(tmp_path, monkeypatch):
+    """A video file's frames are read and detected in a child process
+    (zf3d.threads.prefetch_process, labels sent as blob crops): the same tracks, bit for
+    bit, as detection in a thread; detect_process false keeps the thread."""
+    import zf3d.track2d as t2d
+    from zf3d.io.video import FrameSource
+
+    frames, _, _ = _synthetic_video()
+    path = tmp_path / "v.avi"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 30, (320, 220), False)
+    for f in frames:
+        out.write(f)
+    out.release()
+    calls = []
+
+    def spy(func, args, depth):
+        calls.append(func.__name__)
+        return t2d_process(func, args, depth)
+
+    t2d_process = t2d.prefetch_process
+    monkeypatch.setattr(t2d, "prefetch_process", spy)
+    child = t2d.track_source(FrameSource(path), 3, {"particles": 150})
+    assert calls == ["detect_frames"]
+    thread = t2d.track_source(FrameSource(path), 3, {"particles": 150, "detect_process": False})
+    assert calls == ["detect_frames"]
+    pd.testing.assert_frame_equal(child, thread)
+
+
 def test_fish_alone_and_far_score_a_subset_of_their_particles(monkeypatch):
     """A fish alone in its blob and far from the others is scored on FAR_PARTICLES of its
     particles (it restarts from its blob either way); fish that meet are scored on all.
