@@ -1939,6 +1939,10 @@ def _chunk_job(source, spans, k: int, n_fish: int, p: dict, background, single) 
     # (FishStreams), so a chunk converges to the unchunked run. No stitching here: that
     # runs once on the joined table.
     chunk_p = {**p, "stitch": {**p["stitch"], "enabled": False}}
+    if int(p["workers"]) > 1:
+        # chunks tracked side by side already take the cores: no detection process each
+        # (short videos, 2 workers: ratio to decoding 0.18 -> 0.15 with them)
+        chunk_p["detect_process"] = False
     start, stop = spans[k]
     return (source, start, stop, n_fish, chunk_p, background, single)
 
