@@ -78,7 +78,10 @@ def _read(stream):
     if len(head) < 8:
         raise EOFError
     (n,) = struct.unpack("<Q", head)
-    return pickle.loads(stream.read(n))
+    data = stream.read(n)
+    if len(data) < n:  # the writer died mid-item
+        raise EOFError
+    return pickle.loads(data)
 
 
 def _serve() -> None:
@@ -108,13 +111,13 @@ def prefetch_process(func: Callable[..., Iterator[T]], args: tuple, depth: int) 
     ahead of the caller.
 
     Unlike :func:`prefetch`, the work shares no interpreter lock with the caller: reading
-    and detecting frames in a child process while the filter runs in the parent used both
-    cores better (synthetic 5 fish, 1280 x 1024, 1800 frames: 17.6 -> 14.5 ms of CPU per
-    frame, docs/benchmarks.md). The child is a fresh interpreter (``python -c``, the
-    module-level ``func`` and ``args`` and the items pickled through a pipe): safe whatever
-    threads the caller runs, and no ``if __name__ == "__main__"`` needed in the caller's
-    script. The items should be small. The child's exceptions are re-raised in the caller;
-    closing the returned generator stops the child.
+    and detecting frames in a child process while the filter runs in the parent made
+    track2d about 9 % faster, with 1-2 ms less CPU per frame (docs/benchmarks.md). The
+    child is a fresh interpreter (``python -c``; the module-level ``func``, its ``args``
+    and the items are pickled through a pipe): safe whatever threads the caller runs, and
+    no ``if __name__ == "__main__"`` needed in the caller's script. The items should be
+    small. The child's exceptions are re-raised in the caller; closing the returned
+    generator stops the child.
     """
     proc = subprocess.Popen(
         [sys.executable, "-c", "from zf3d.threads import _serve; _serve()"],
