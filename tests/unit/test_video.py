@@ -155,3 +155,34 @@ def test_a_video_decodes_straight_to_grey_where_its_format_allows(tmp_path, four
         assert g.shape == (48, 64) and g.dtype == np.uint8
         assert int(cv2.absdiff(g, r).max()) <= video.LUMA_TOLERANCE
     assert np.array_equal(src.sample(3)[1], grey[6])  # the sample reads the same way
+
+
+def test_the_sample_decodes_from_keyframes_and_reads_the_same_frames(tmp_path):
+    import av
+
+    import zf3d.io.video as video
+
+    # MPEG-4 as OpenCV writes it: a keyframe every 12 frames
+    ramp = np.tile(np.linspace(0, 255, 64), (48, 1))
+    path = tmp_path / "v.mp4"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 48))
+    for i in range(120):
+        out.write(cv2.cvtColor(np.roll(ramp, 3 * i, axis=1).astype(np.uint8), cv2.COLOR_GRAY2BGR))
+    out.release()
+    with av.open(str(path)) as container:
+        keys = video._keyframes(container)
+    assert keys[:, 0].tolist() == list(range(0, 120, 12))
+    src = FrameSource(path)
+    grey = list(src)
+    planes = video.read_from_keyframes(path, [0, 5, 30, 61, 119])
+    assert planes is not None and len(planes) == 5
+    # the planes are what OpenCV decodes, frame for frame, and the sample is made of them
+    for i, plane in zip([0, 5, 30, 61, 119], planes, strict=True):
+        assert np.array_equal(video.LIMITED_TO_FULL[plane], grey[i])
+    assert all(
+        np.array_equal(f, grey[i]) for i, f in zip([0, 30, 60, 89, 119], src.sample(5), strict=True)
+    )
+    win = src.window(7, 100)  # a window's frames are the file's 7 .. 99
+    assert np.array_equal(win.sample(3)[1], grey[7 + 46])
+    # past the end: the frames there are
+    assert len(video.read_from_keyframes(path, [0, 119, 500])) == 2

@@ -8,6 +8,7 @@ import logging
 from collections.abc import Iterator
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 
@@ -242,12 +243,21 @@ class FrameSource:
         )
 
     def sample(self, n: int) -> np.ndarray:
-        """``n`` frames evenly spaced over the source, shape (n, height, width) uint8."""
+        """``n`` frames evenly spaced over the source, shape (n, height, width) uint8.
+
+        A video's frames are decoded from the keyframe before each where that skips frames
+        (:func:`read_from_keyframes`), else with OpenCV, which seeks only past long gaps:
+        its seek decodes from a keyframe at least 16 frames before the target.
+        """
         n = max(1, min(n, self.n_frames))
         wanted = np.linspace(0, self.n_frames - 1, n).round().astype(int) + self.offset
         wanted = set(wanted.tolist())
         if self._files is not None:
             return np.stack([self._mask(self._read_image(self._files[i])) for i in sorted(wanted)])
+        if self._luma is not None:  # PyAV gives the luma plane, not OpenCV's BGR -> grey
+            planes = read_from_keyframes(self.path, sorted(wanted))
+            if planes:
+                return np.stack([self._mask(self._grey(f)) for f in planes])
         out = []
         cap = self._capture()
         try:
@@ -269,6 +279,113 @@ class FrameSource:
         if not out:
             raise Zf3dError(f"{self.path}: no frames could be decoded")
         return np.stack(out)
+
+
+def read_from_keyframes(path: Path, wanted: list[int]) -> list[np.ndarray] | None:
+    """Luma planes of a video's frames ``wanted``, each decoded from the keyframe before it.
+
+    PyAV seeks to exactly that keyframe (OpenCV's seek decodes from one at least 16 frames
+    earlier), so a sample of frames closer together than :data:`SEEK_MIN_GAP` costs the
+    frames from each one's keyframe, not every frame of the video: 60 frames of an 1800-frame
+    MPEG-4 video with a keyframe every 12 took 1.0 s instead of 3.0. Where no keyframe lies
+    past the frames already decoded, it decodes on (a video with keyframes 250 apart is
+    decoded through, as before).
+
+    Parameters
+    ----------
+    path : Path
+        A video whose first plane is its luma (:func:`_luma_range` is not None).
+    wanted : list of int
+        Frame numbers in the file, ascending.
+
+    Returns
+    -------
+    list of ndarray, shape (height, width) uint8, or None
+        The luma planes as OpenCV reads them with BGR conversion off (checked on the first
+        frame, bit for bit), fewer if the video ends early; None where PyAV cannot vouch
+        for them: no timestamps or frame rate, a first frame that differs from OpenCV's, or
+        a decoded frame number that is not the one wanted (variable frame rate). The caller
+        then reads with OpenCV.
+    """
+    try:
+        with av.open(str(path)) as index, av.open(str(path)) as video:
+            keys = _keyframes(index)
+            stream = video.streams.video[0]
+            stream.thread_type = "AUTO"  # FFmpeg's frame threads, as OpenCV's decoder
+            frames = video.decode(stream)
+            first = next(frames, None)
+            if keys is None or not _same_first_frame(path, stream, first):
+                return None
+            number = _frame_number(stream)
+            pos, out = 1, []  # the next frame the decoder returns
+            if wanted and wanted[0] == 0:
+                out.append(_plane(first))
+                wanted = wanted[1:]
+            for i in wanted:
+                k = np.searchsorted(keys[:, 0], i, side="right") - 1
+                if k >= 0 and keys[k, 0] > pos:  # skip the frames before that keyframe
+                    video.seek(int(keys[k, 1]), stream=stream, backward=True)
+                    frames = video.decode(stream)
+                for f in frames:
+                    if f.pts is None:
+                        return None
+                    if number(f.pts) >= i:
+                        break
+                else:
+                    return out  # the video ended
+                if number(f.pts) != i:
+                    return None
+                pos = i + 1
+                out.append(_plane(f))
+            return out
+    except (av.error.FFmpegError, OSError, ValueError) as err:
+        log.debug("%s: PyAV cannot read it (%s); OpenCV reads the sample", path, err)
+        return None
+
+
+def _keyframes(container) -> np.ndarray | None:
+    """``(frame number, pts)`` of a video's keyframes, (k, 2) int64, from its packets (no
+    decoding: about 0.02 s per 1800 frames); None without timestamps or frame rate."""
+    stream = container.streams.video[0]
+    number = _frame_number(stream)
+    if number is None:
+        return None
+    pts = [p.pts for p in container.demux(stream) if p.is_keyframe and p.pts is not None]
+    if not pts:
+        return None
+    pts = np.unique(np.asarray(pts, np.int64))
+    return np.stack([[number(t) for t in pts], pts], axis=1)
+
+
+def _frame_number(stream):
+    """A function from a stream's timestamps to frame numbers (constant frame rate), or
+    None where the stream gives no rate or time base."""
+    rate, base = stream.average_rate or stream.guessed_rate, stream.time_base
+    if not rate or not base:
+        return None
+    start = stream.start_time or 0
+    return lambda pts: int(round(float((pts - start) * base * rate)))
+
+
+def _same_first_frame(path: Path, stream, first) -> bool:
+    """Whether ``first``, the first frame PyAV decoded from ``stream``, is frame 0 and
+    equals OpenCV's luma plane of it."""
+    number = _frame_number(stream)
+    if first is None or first.pts is None or number is None or number(first.pts) != 0:
+        return False
+    cap = _LumaCapture(path)
+    try:
+        ok, plane = cap.read()
+    finally:
+        cap.release()
+    return bool(ok) and np.array_equal(_plane(first), plane)
+
+
+def _plane(frame) -> np.ndarray:
+    """A PyAV frame's first plane as (height, width) uint8 (a copy)."""
+    plane = frame.planes[0]
+    rows = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)
+    return rows[:, : plane.width].copy()
 
 
 def _grey(frame: np.ndarray) -> np.ndarray:
