@@ -157,18 +157,22 @@ def test_a_video_decodes_straight_to_grey_where_its_format_allows(tmp_path, four
     assert np.array_equal(src.sample(3)[1], grey[6])  # the sample reads the same way
 
 
+def _mpeg4(path, n: int = 120):
+    """An MPEG-4 video as OpenCV writes it (a keyframe every 12 frames), moving ramps."""
+    ramp = np.tile(np.linspace(0, 255, 64), (48, 1))
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 48))
+    for i in range(n):
+        out.write(cv2.cvtColor(np.roll(ramp, 3 * i, axis=1).astype(np.uint8), cv2.COLOR_GRAY2BGR))
+    out.release()
+    return path
+
+
 def test_the_sample_decodes_from_keyframes_and_reads_the_same_frames(tmp_path):
     import av
 
     import zf3d.io.video as video
 
-    # MPEG-4 as OpenCV writes it: a keyframe every 12 frames
-    ramp = np.tile(np.linspace(0, 255, 64), (48, 1))
-    path = tmp_path / "v.mp4"
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 48))
-    for i in range(120):
-        out.write(cv2.cvtColor(np.roll(ramp, 3 * i, axis=1).astype(np.uint8), cv2.COLOR_GRAY2BGR))
-    out.release()
+    path = _mpeg4(tmp_path / "v.mp4")
     with av.open(str(path)) as container:
         keys = video._keyframes(container)
     assert keys[:, 0].tolist() == list(range(0, 120, 12))
@@ -186,3 +190,19 @@ def test_the_sample_decodes_from_keyframes_and_reads_the_same_frames(tmp_path):
     assert np.array_equal(win.sample(3)[1], grey[7 + 46])
     # past the end: the frames there are
     assert len(video.read_from_keyframes(path, [0, 119, 500])) == 2
+
+
+def test_a_sample_spread_wider_than_the_seek_gap_seeks_with_opencv(tmp_path, monkeypatch):
+    import zf3d.io.video as video
+
+    src = FrameSource(_mpeg4(tmp_path / "v.mp4"))
+    grey = list(src)
+    read = []
+    monkeypatch.setattr(video, "read_from_keyframes", lambda *a: read.append(a))
+    src.sample(5)  # 120 frames, 5 samples: 30 apart, within SEEK_MIN_GAP
+    assert len(read) == 1
+    monkeypatch.setattr(video, "SEEK_MIN_GAP", 10)  # now wider: no keyframe index
+    sample = src.sample(5)
+    assert len(read) == 1
+    expected = [grey[i] for i in (0, 30, 60, 89, 119)]
+    assert all(np.array_equal(f, g) for f, g in zip(sample, expected, strict=True))

@@ -245,16 +245,19 @@ class FrameSource:
     def sample(self, n: int) -> np.ndarray:
         """``n`` frames evenly spaced over the source, shape (n, height, width) uint8.
 
-        A video's frames are decoded from the keyframe before each where that skips frames
-        (:func:`read_from_keyframes`), else with OpenCV, which seeks only past long gaps:
-        its seek decodes from a keyframe at least 16 frames before the target.
+        Frames of a video closer together than :data:`SEEK_MIN_GAP` are decoded from the
+        keyframe before each where that skips frames (:func:`read_from_keyframes`);
+        farther apart, OpenCV seeks to each (its seek decodes from a keyframe at least 16
+        frames before the target, too many for short gaps).
         """
         n = max(1, min(n, self.n_frames))
         wanted = np.linspace(0, self.n_frames - 1, n).round().astype(int) + self.offset
         wanted = set(wanted.tolist())
         if self._files is not None:
             return np.stack([self._mask(self._read_image(self._files[i])) for i in sorted(wanted)])
-        if self._luma is not None:  # PyAV gives the luma plane, not OpenCV's BGR -> grey
+        # PyAV gives the luma plane, not OpenCV's BGR -> grey; its keyframe index reads
+        # every packet, which a long video's widely spaced sample does not need
+        if self._luma is not None and self.n_frames <= n * SEEK_MIN_GAP:
             planes = read_from_keyframes(self.path, sorted(wanted))
             if planes:
                 return np.stack([self._mask(self._grey(f)) for f in planes])
@@ -304,8 +307,10 @@ def read_from_keyframes(path: Path, wanted: list[int]) -> list[np.ndarray] | Non
         The luma planes as OpenCV reads them with BGR conversion off (checked on the first
         frame, bit for bit), fewer if the video ends early; None where PyAV cannot vouch
         for them: no timestamps or frame rate, a first frame that differs from OpenCV's, or
-        a decoded frame number that is not the one wanted (variable frame rate). The caller
-        then reads with OpenCV.
+        no decoded frame with the number wanted. The caller then reads with OpenCV. Frame
+        numbers come from the timestamps at the stream's mean rate: where frames are
+        missing (variable frame rate) a neighbouring frame may be read, which a background
+        sample does not mind.
     """
     try:
         with av.open(str(path)) as index, av.open(str(path)) as video:
