@@ -44,6 +44,7 @@ from tqdm import tqdm
 from zf3d import stitch as stitching
 from zf3d.detect import (
     BlobTable,
+    LabelCanvas,
     blob_table,
     contrast,
     detect_frame,
@@ -53,7 +54,6 @@ from zf3d.detect import (
     mask_from_contrast,
     polarity,
     split_blobs,
-    unpack_labels,
 )
 from zf3d.errors import Zf3dError
 from zf3d.io.video import FrameSource
@@ -1473,10 +1473,11 @@ def track(
         return labels, blobs
 
     def from_child(items) -> Iterator[tuple[np.ndarray, BlobTable]]:
+        canvas = LabelCanvas()  # the filter keeps no frame's labels past its update
         for t, (packed, blobs, odd) in enumerate(items):
             if odd:
                 odd_frames.append(t)
-            yield unpack_labels(packed), blobs
+            yield canvas.rebuild(packed), blobs
 
     odd_frames: list[int] = []
     # Detection does not depend on the filter's state (unless blobs are split by the

@@ -336,3 +336,19 @@ def test_blob_crops_rebuild_the_label_image_exactly():
     np.testing.assert_array_equal(unpack_labels(pack_labels(labels, blobs)), labels)
     empty, none = find_blobs(np.zeros((10, 10), bool), 3)
     np.testing.assert_array_equal(unpack_labels(pack_labels(empty, none)), empty)
+
+
+def test_a_reused_label_canvas_rebuilds_every_frame_of_a_stream_exactly():
+    from zf3d.detect import LabelCanvas, find_blobs, pack_labels
+
+    rng = np.random.default_rng(4)
+    canvas = LabelCanvas()
+    for _ in range(6):  # blobs move, appear and vanish: the previous frame's must go
+        mask = np.zeros((60, 80), bool)
+        for _ in range(rng.integers(0, 6)):
+            x, y = rng.integers(0, 70), rng.integers(0, 50)
+            mask[y : y + rng.integers(2, 12), x : x + rng.integers(2, 12)] = True
+        labels, blobs = find_blobs(mask, 3)
+        np.testing.assert_array_equal(canvas.rebuild(pack_labels(labels, blobs)), labels)
+    bigger, blobs = find_blobs(np.ones((70, 90), bool), 3)  # another size: a new buffer
+    np.testing.assert_array_equal(canvas.rebuild(pack_labels(bigger, blobs)), bigger)
