@@ -167,29 +167,95 @@ def _mpeg4(path, n: int = 120):
     return path
 
 
-def test_the_sample_decodes_from_keyframes_and_reads_the_same_frames(tmp_path):
+def test_the_sample_decodes_from_keyframes_and_reads_the_same_frames(tmp_path, monkeypatch):
     import av
 
     import zf3d.io.video as video
 
     path = _mpeg4(tmp_path / "v.mp4")
     with av.open(str(path)) as container:
-        keys = video._keyframes(container)
-    assert keys[:, 0].tolist() == list(range(0, 120, 12))
+        pts, keys = video.packet_index(container)
+    assert len(pts) == 120 and (np.diff(pts) > 0).all()
+    assert keys[0] == 0 and len(keys) >= 5  # keyframes to seek to
     src = FrameSource(path)
     grey = list(src)
     planes = video.read_from_keyframes(path, [0, 5, 30, 61, 119])
     assert planes is not None and len(planes) == 5
-    # the planes are what OpenCV decodes, frame for frame, and the sample is made of them
     for i, plane in zip([0, 5, 30, 61, 119], planes, strict=True):
         assert np.array_equal(video.LIMITED_TO_FULL[plane], grey[i])
-    assert all(
-        np.array_equal(f, grey[i]) for i, f in zip([0, 30, 60, 89, 119], src.sample(5), strict=True)
-    )
-    win = src.window(7, 100)  # a window's frames are the file's 7 .. 99
-    assert np.array_equal(win.sample(3)[1], grey[7 + 46])
+    # the sample is made of those planes (not OpenCV's fallback), windows included
+    calls, read = [], video.read_from_keyframes
+
+    def spy(*args):
+        calls.append(read(*args))
+        return calls[-1]
+
+    monkeypatch.setattr(video, "read_from_keyframes", spy)
+    for source, idx in ((src, [0, 30, 60, 89, 119]), (src.window(7, 100), [7, 53, 99])):
+        sample = source.sample(len(idx))
+        assert calls[-1] is not None
+        assert all(np.array_equal(f, grey[i]) for f, i in zip(sample, idx, strict=True))
     # past the end: the frames there are
+    monkeypatch.undo()
     assert len(video.read_from_keyframes(path, [0, 119, 500])) == 2
+
+
+def test_frames_are_numbered_by_their_timestamps_rank_as_opencv_counts_them(tmp_path):
+    """A timestamp gap (a dropped frame) must not shift the sample's frame numbers."""
+    from fractions import Fraction
+
+    import av
+
+    import zf3d.io.video as video
+
+    path = tmp_path / "gap.mp4"
+    ramp = np.tile(np.linspace(0, 255, 64), (48, 1))
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("mpeg4", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        stream.time_base = Fraction(1, 30)
+        stream.codec_context.gop_size = 12
+        for i in range(90):
+            img = np.roll(ramp, 3 * i, axis=1).astype(np.uint8)
+            frame = av.VideoFrame.from_ndarray(np.dstack([img] * 3), format="rgb24")
+            frame = frame.reformat(format="yuv420p")
+            frame.pts = i + (i >= 40)  # no frame at timestamp 40
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    src = FrameSource(path)
+    grey = list(src)
+    assert len(grey) == 90
+    idx = [0, 20, 45, 60, 89]
+    planes = video.read_from_keyframes(path, idx)
+    assert planes is not None
+    for i, plane in zip(idx, planes, strict=True):
+        assert np.array_equal(video.LIMITED_TO_FULL[plane], grey[i])
+
+
+class _Packet:
+    def __init__(self, pts, key):
+        self.pts, self.is_keyframe, self.size = pts, key, 100
+
+
+class _Container:
+    def __init__(self, packets):
+        self.streams = type("S", (), {"video": [None]})()
+        self._packets = packets
+
+    def demux(self, stream):
+        return iter(self._packets)
+
+
+def test_the_packet_index_refuses_timestamps_that_are_no_frame_numbers():
+    import zf3d.io.video as video
+
+    # B-frames: packets in decode order; ranks are display order
+    pts, keys = video.packet_index(_Container([_Packet(p, p == 0) for p in (0, 3, 1, 2, 6)]))
+    assert pts.tolist() == [0, 1, 2, 3, 6] and keys.tolist() == [0]
+    assert video.packet_index(_Container([_Packet(0, True), _Packet(0, False)])) is None
+    assert video.packet_index(_Container([_Packet(0, True), _Packet(None, False)])) is None
 
 
 def test_a_sample_spread_wider_than_the_seek_gap_seeks_with_opencv(tmp_path, monkeypatch):

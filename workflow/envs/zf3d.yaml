@@ -7,10 +7,12 @@ dependencies:
   - pip
   - pip:
       - opencv-python-headless
+      - av
       - numpy
       - open3d
       - gtsam
       - scipy
+      - numba
       - pandas
       - pyyaml
       - jsonschema

@@ -294,89 +294,98 @@ def read_from_keyframes(path: Path, wanted: list[int]) -> list[np.ndarray] | Non
     past the frames already decoded, it decodes on (a video with keyframes 250 apart is
     decoded through, as before).
 
+    Frames are numbered as OpenCV counts them, by the rank of their timestamp among all the
+    video's packets (:func:`packet_index`), not by timestamp x frame rate: a dropped or
+    irregular timestamp does not shift the numbers.
+
     Parameters
     ----------
     path : Path
         A video whose first plane is its luma (:func:`_luma_range` is not None).
     wanted : list of int
-        Frame numbers in the file, ascending.
+        Frame numbers in the file, ascending, no repeats.
 
     Returns
     -------
     list of ndarray, shape (height, width) uint8, or None
-        The luma planes as OpenCV reads them with BGR conversion off (checked on the first
-        frame, bit for bit), fewer if the video ends early; None where PyAV cannot vouch
-        for them: no timestamps or frame rate, a first frame that differs from OpenCV's, or
-        no decoded frame with the number wanted. The caller then reads with OpenCV. Frame
-        numbers come from the timestamps at the stream's mean rate: where frames are
-        missing (variable frame rate) a neighbouring frame may be read, which a background
-        sample does not mind.
+        The luma planes as OpenCV reads them with BGR conversion off, fewer if the video
+        ends early. None where PyAV cannot vouch for them, and the caller reads with OpenCV:
+        packets without or with repeated timestamps, a first frame that is not the first
+        timestamp or differs from OpenCV's (checked bit for bit), a decoded timestamp
+        that no packet has, frames decoded on that skip a number, or a seek that lands
+        past the frame wanted (e.g. MPEG-TS).
     """
     try:
         with av.open(str(path)) as index, av.open(str(path)) as video:
-            keys = _keyframes(index)
+            found = packet_index(index)
             stream = video.streams.video[0]
             stream.thread_type = "AUTO"  # FFmpeg's frame threads, as OpenCV's decoder
             frames = video.decode(stream)
             first = next(frames, None)
-            if keys is None or not _same_first_frame(path, stream, first):
+            if found is None or not _same_first_frame(path, first, int(found[0][0])):
                 return None
-            number = _frame_number(stream)
+            pts, keys = found
+
+            def number(frame) -> int:
+                k = int(np.searchsorted(pts, frame.pts)) if frame.pts is not None else -1
+                return k if 0 <= k < len(pts) and pts[k] == frame.pts else -1
+
             pos, out = 1, []  # the next frame the decoder returns
             if wanted and wanted[0] == 0:
                 out.append(_plane(first))
                 wanted = wanted[1:]
             for i in wanted:
-                k = np.searchsorted(keys[:, 0], i, side="right") - 1
-                if k >= 0 and keys[k, 0] > pos:  # skip the frames before that keyframe
-                    video.seek(int(keys[k, 1]), stream=stream, backward=True)
-                    frames = video.decode(stream)
+                k = np.searchsorted(keys, i, side="right") - 1
+                if k >= 0 and keys[k] > pos:  # skip the frames before that keyframe
+                    video.seek(int(pts[keys[k]]), stream=stream, backward=True)
+                    frames, pos = video.decode(stream), int(keys[k])
                 for f in frames:
-                    if f.pts is None:
+                    got = number(f)
+                    if got != pos:  # not the frame that comes next
                         return None
-                    if number(f.pts) >= i:
+                    pos += 1
+                    if got == i:
+                        out.append(_plane(f))
                         break
                 else:
                     return out  # the video ended
-                if number(f.pts) != i:
-                    return None
-                pos = i + 1
-                out.append(_plane(f))
             return out
     except (av.error.FFmpegError, OSError, ValueError) as err:
         log.debug("%s: PyAV cannot read it (%s); OpenCV reads the sample", path, err)
         return None
 
 
-def _keyframes(container) -> np.ndarray | None:
-    """``(frame number, pts)`` of a video's keyframes, (k, 2) int64, from its packets (no
-    decoding: about 0.02 s per 1800 frames); None without timestamps or frame rate."""
+def packet_index(container) -> tuple[np.ndarray, np.ndarray] | None:
+    """A video's packet timestamps in order, and which frame numbers are keyframes.
+
+    Reads the packets only (no decoding: about 0.02 s per 1800 frames). Frame ``k`` is the
+    packet with the ``k``-th smallest timestamp, as OpenCV counts frames when every packet
+    is one frame.
+
+    Returns
+    -------
+    (pts, keys) or None
+        ``pts``: (n,) int64, ascending; ``keys``: (k,) int64, frame numbers of keyframes.
+        None where a packet has no timestamp or two share one (the rank is no frame
+        number then).
+    """
     stream = container.streams.video[0]
-    number = _frame_number(stream)
-    if number is None:
+    packets = [(p.pts, p.is_keyframe) for p in container.demux(stream) if p.size > 0]
+    if not packets or any(t is None for t, _ in packets):
         return None
-    pts = [p.pts for p in container.demux(stream) if p.is_keyframe and p.pts is not None]
-    if not pts:
+    pts = np.array([t for t, _ in packets], np.int64)
+    order = np.argsort(pts, kind="stable")
+    pts = pts[order]
+    if (np.diff(pts) <= 0).any():
         return None
-    pts = np.unique(np.asarray(pts, np.int64))
-    return np.stack([[number(t) for t in pts], pts], axis=1)
+    key = np.array([k for _, k in packets], bool)[order]
+    return pts, np.flatnonzero(key)
 
 
-def _frame_number(stream):
-    """A function from a stream's timestamps to frame numbers (constant frame rate), or
-    None where the stream gives no rate or time base."""
-    rate, base = stream.average_rate or stream.guessed_rate, stream.time_base
-    if not rate or not base:
-        return None
-    start = stream.start_time or 0
-    return lambda pts: int(round(float((pts - start) * base * rate)))
-
-
-def _same_first_frame(path: Path, stream, first) -> bool:
-    """Whether ``first``, the first frame PyAV decoded from ``stream``, is frame 0 and
-    equals OpenCV's luma plane of it."""
-    number = _frame_number(stream)
-    if first is None or first.pts is None or number is None or number(first.pts) != 0:
+def _same_first_frame(path: Path, first, first_pts: int) -> bool:
+    """Whether ``first``, the first frame PyAV decoded, has the video's first timestamp and
+    equals OpenCV's luma plane of frame 0."""
+    if first is None or first.pts != first_pts:
         return False
     cap = _LumaCapture(path)
     try:
