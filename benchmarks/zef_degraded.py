@@ -40,10 +40,14 @@ def degrade(
     """Noisy, thinned, merged copy of one view's detections (see the module docstring).
 
     With ``return_merged`` also a boolean Series on ``det``'s index: the detection was
-    merged with another (before the drop).
+    merged with another (before the drop). If ``det`` has a ``fish`` column (the truth fish
+    of each detection), the result has ``members``: the tuple of fish each detection stands
+    for. Neither changes the random draws.
     """
     det = det.copy()
     merged = pd.Series(False, index=det.index)
+    if "fish" in det.columns:
+        det["members"] = [(int(f),) for f in det["fish"]]
     det[["x", "y"]] += rng.normal(0.0, noise, (len(det), 2)) if noise > 0 else 0.0
     if merge_px > 0:
         rows = []
@@ -61,6 +65,8 @@ def degrade(
                     merged[occ.index[near]] = True
                 row = occ.iloc[i].copy()
                 row[["x", "y"]] = xy[near].mean(axis=0)
+                if "fish" in occ.columns:
+                    row["members"] = tuple(int(f) for f in occ["fish"].to_numpy()[near])
                 rows.append(row)
             rows.extend(r for _, r in rest.iterrows())
         det = pd.DataFrame(rows).sort_values("frame", kind="stable").reset_index(drop=True)
