@@ -79,26 +79,32 @@ def state(track: np.ndarray, k: int, half: int) -> np.ndarray:
 
 
 def mahalanobis(x0: np.ndarray, x1: np.ndarray, gap: int) -> float:
-    """Squared distance of state x1 from x0's constant-velocity prediction, per unit of q."""
+    """Squared distance of state x1 from x0's constant-velocity prediction, per unit of q.
+
+    ``x0``, ``x1``: position and velocity, shape (2 * dims,).
+    """
     T = float(gap)
     Q = np.array([[T**3 / 3, T**2 / 2], [T**2 / 2, T]])
     Qi = np.linalg.inv(Q)
-    r = x1.reshape(2, 3) - np.stack([x0[:3] + T * x0[3:], x0[3:]])
+    k = len(x0) // 2
+    r = x1.reshape(2, k) - np.stack([x0[:k] + T * x0[k:], x0[k:]])
     return float(np.einsum("ia,ij,ja->", r, Qi, r))
 
 
 def oracle(
     gt: pd.DataFrame,
-    det_of: list[dict],
+    apart,
     half: int,
     min_run: int,
     end_noise: float = 0.0,
     rng: np.random.Generator | None = None,
+    columns: tuple[str, ...] = ("x", "y", "z"),
 ):
     """The oracle's decisions and its relabelled truth.
 
-    ``end_noise`` (mm): Gaussian noise on the truth positions the decisions see (not on
-    the scored tracks), drawn from ``rng``.
+    ``apart(frames, i, j)``: boolean per frame, fish i and j told apart there.
+    ``end_noise``: Gaussian noise on the truth positions the decisions see (not on the
+    scored tracks), in the units of ``columns``, drawn from ``rng``.
 
     Returns
     -------
@@ -108,7 +114,7 @@ def oracle(
         The truth table with ``id`` as the oracle labels it.
     """
     fish = sorted(gt["id"].unique())
-    pos = {f: g.set_index("frame")[["x", "y", "z"]] for f, g in gt.groupby("id")}
+    pos = {f: g.set_index("frame")[list(columns)] for f, g in gt.groupby("id")}
     if end_noise > 0:
         pos = {f: p + rng.normal(0.0, end_noise, p.shape) for f, p in pos.items()}
     events = []
@@ -117,11 +123,11 @@ def oracle(
             common = pos[i].index.intersection(pos[j].index).to_numpy()
             if len(common) < 3:
                 continue
-            apart = apart_mask(common, i, j, det_of)
+            told = apart(common, i, j)
             # A stretch must lie between two frames where the pair is apart, in a run
             # of consecutive frames (gaps in the truth cut it).
             consecutive = np.diff(common) == 1
-            for s, e in runs(~apart):
+            for s, e in runs(~told):
                 if s == 0 or e == len(common) or e - s < min_run:
                     continue
                 if not consecutive[s - 1 : e].all():
@@ -205,7 +211,12 @@ def main() -> None:
                     deg = degrade(det, rng, a.noise, a.drop, a.merge_px)
                     det_of.append(detection_of(deg))
                 events, res = oracle(
-                    gt, det_of, a.vel_frames, a.min_run, a.end_noise, np.random.default_rng(seed)
+                    gt,
+                    lambda fr, i, j, det_of=det_of: apart_mask(fr, i, j, det_of),
+                    a.vel_frames,
+                    a.min_run,
+                    a.end_noise,
+                    np.random.default_rng(seed),
                 )
                 m = evaluate(res, gt, 5.0)
                 n = [e["frames"] for e in events]
