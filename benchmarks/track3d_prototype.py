@@ -1,0 +1,250 @@
+"""Prototype: one particle filter per fish in 3D, weighted by both views' images at once.
+
+``stereo_switches.py`` found that most 3D identity switches of synthetic stereo come where
+one view kept the two fish apart: the 2D tracks of the other view, inside blobs of
+several fish, hand the fusion wrong ids and positions. This prototype tests the
+alternative the paper's conclusion points to: track in 3D directly. Each fish is a
+particle filter over its 3D position and velocity (white-noise acceleration, mm per
+frame); a particle's body (the fish's length and width, along its velocity) is projected
+into every view as an ellipse, and its weight is the product over the views of the
+paper's eq. (8): the share of the ellipse's sample points on foreground, a point that the
+other fish's predicted ellipses also cover counting 1 / (1 + their number). A fish
+merged with others in one view is still told apart by the other view, with no pairing
+step.
+
+Not part of the workflow: a measurement of the idea. Initial positions, velocities and
+body sizes come from the workflow's own 3D tracks (``zf3d.fuse3d.fuse`` on the cached 2D
+tracks) at the first frame; everything after that from the videos. Scores with
+``zf3d.evaluate`` at 10 mm against the 3D truth, next to the fused tracks' score.
+
+Usage::
+
+    python benchmarks/track3d_prototype.py DIR [--tracker-seed 0] [--seed 0] [--particles 300]
+        [--frames N] [--sigma-a 0.5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+FPS = 30.0  # make_experiment's default
+
+
+def body_ellipses(cam, pos, heading, length, width):
+    """Projected body ellipses of particles.
+
+    Parameters
+    ----------
+    cam : zf3d.camera.Camera
+    pos, heading : ndarray, shape (n, P, 3)
+        Centres (mm) and unit body directions.
+    length, width : ndarray, shape (n,)
+        Body size, mm.
+
+    Returns
+    -------
+    centre : ndarray, shape (n, P, 2), px
+    major, minor : ndarray, shape (n,), px (full axes, median over the particles)
+    angle : ndarray, shape (n, P), deg
+    """
+    n, P, _ = pos.shape
+    half = (0.5 * length)[:, None, None] * heading
+    c = cam.project(pos.reshape(-1, 3)).reshape(n, P, 2)
+    h = cam.project((pos + half).reshape(-1, 3)).reshape(n, P, 2)
+    t = cam.project((pos - half).reshape(-1, 3)).reshape(n, P, 2)
+    d = h - t
+    angle = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    depth = np.linalg.norm(pos - cam.center, axis=-1)
+    major = np.median(np.linalg.norm(d, axis=-1), axis=1)
+    minor = np.median(width[:, None] * cam.K[0, 0] / depth, axis=1)
+    return c, np.maximum(major, minor), minor, angle
+
+
+def coverage(labels, centre, major, minor, angle, unit, others):
+    """Per particle, the share of its ellipse on foreground (eq. 8), shared points discounted.
+
+    ``others``: per fish, the other fish's predicted ellipses ``(centres (J, 2), cos, sin,
+    half_major, half_minor)``.
+    """
+    from zf3d.kernels import ellipse_cover_counts, ellipse_labels
+
+    lab, pts = ellipse_labels(centre, major, minor, angle, unit, labels, points=True)
+    fg = (lab > 0).astype(np.float64)
+    n, P, m = lab.shape
+    share = np.ones_like(fg)
+    for i in range(n):
+        c, co, si, ha, hb = others[i]
+        if not len(c):
+            continue
+        on = fg[i] > 0
+        if not on.any():
+            continue
+        q = pts[i][on]
+        k = ellipse_cover_counts(q[:, 0], q[:, 1], c, co, si, ha, hb)
+        s = np.ones((P, m))
+        s[on] = 1.0 / (1.0 + k)
+        share[i] = s
+    return (fg * share).mean(axis=2)
+
+
+def headings(vel, fallback, min_speed):
+    """Unit body directions (n, P, 3): along the velocity, else the fish's last heading."""
+    speed = np.linalg.norm(vel, axis=-1, keepdims=True)
+    u = vel / np.maximum(speed, 1e-9)
+    return np.where(speed > min_speed, u, fallback[:, None, :])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("experiment", type=Path)
+    ap.add_argument("--tracker-seed", type=int, default=0, help="cached 2D tracks for the start")
+    ap.add_argument("--seed", type=int, default=0, help="the filter's random generator")
+    ap.add_argument("--particles", type=int, default=300)
+    ap.add_argument("--frames", type=int, default=0, help="0: all")
+    ap.add_argument("--sigma-a", type=float, default=0.5, help="mm/frame^2")
+    ap.add_argument("--sigma-p", type=float, default=0.3, help="mm per frame")
+    ap.add_argument("--sigma-h", type=float, default=0.15, help="heading noise per frame, rad")
+    ap.add_argument("--power", type=float, default=1.0, help="weight = coverage ** power")
+    ap.add_argument("--min-speed", type=float, default=0.3, help="mm/frame, for the heading")
+    ap.add_argument("--points", type=int, default=48, help="sample points per ellipse")
+    ap.add_argument("--out", type=Path, help="also write the 3D tracks here")
+    a = ap.parse_args()
+    sys.path.insert(0, str(REPO))
+    os.environ.setdefault("TQDM_DISABLE", "1")
+    logging.disable(logging.INFO)
+    from zf3d.detect import detect_frame
+    from zf3d.evaluate import evaluate
+    from zf3d.fuse3d import fuse
+    from zf3d.io.calibration import read_calibration
+    from zf3d.io.video import FrameSource
+    from zf3d.track2d import (
+        DEFAULTS,
+        MAX_FOREGROUND,
+        sample_model,
+        systematic_resample,
+        unit_disc_points,
+    )
+
+    exp = a.experiment
+    group = read_calibration(exp / "gt" / "cameras.yaml")
+    gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
+    n = int(gt["id"].nunique())
+    tracks2d = {
+        v: pd.read_csv(exp / f"tracks2d_seed{a.tracker_seed}" / f"{v}.csv") for v in group.names
+    }
+    fused = fuse(group, tracks2d, n, FPS, {})
+    counts = fused.groupby("frame")["id"].nunique()
+    if not (counts == n).any():
+        raise SystemExit(f"no frame of the fused tracks has all {n} fish")
+    f0 = int(counts.index[(counts == n).to_numpy()][0])  # the first frame with every fish
+    start = fused[fused["frame"] == f0].sort_values("id")
+
+    # Body sizes: the top view's ellipses of each fish alone in its blob, at its depth.
+    top = group.names[0]
+    cam_t = group.cameras[0]
+    t2 = tracks2d[top]
+    length, width = np.zeros(n), np.zeros(n)
+    for k, r in enumerate(start.itertuples()):
+        rows = t2[(t2["id"] == getattr(r, f"id_{top}")) & (t2["n_in_blob"] == 1)]
+        rows = rows[rows["frame"] < f0 + 100]
+        depth = float(np.linalg.norm(np.array([r.x, r.y, r.z]) - cam_t.center))
+        length[k] = np.median(rows["major"]) * depth / cam_t.K[0, 0]
+        width[k] = np.median(rows["minor"]) * depth / cam_t.K[0, 0]
+    length = np.where(np.isfinite(length), length, np.nanmedian(length))
+    width = np.where(np.isfinite(width), width, np.nanmedian(width))
+
+    # Each view's background model, as track2d builds it.
+    p2 = dict(DEFAULTS)
+    models = []
+    for v in group.names:
+        src = FrameSource(exp / "videos" / f"{v}.mp4")
+        pv, bg, _ = sample_model(src.sample(int(p2["background_frames"])), p2, n)
+        models.append((src, pv, np.clip(np.rint(bg), 0, 255).astype(np.uint8)))
+
+    rng = np.random.default_rng(a.seed)
+    P = a.particles
+    pos = np.repeat(start[["x", "y", "z"]].to_numpy(float)[:, None], P, axis=1)
+    vel = np.repeat(start[["vx", "vy", "vz"]].to_numpy(float)[:, None] / FPS, P, axis=1)
+    head = headings(vel[:, 0], np.tile([1.0, 0.0, 0.0], (n, 1)), a.min_speed)[:, 0]
+    hd = np.repeat(head[:, None], P, axis=1)  # each particle's body direction
+    unit = unit_disc_points(a.points)
+    rows = []
+    est_pos, est_vel = pos[:, 0].copy(), vel[:, 0].copy()
+    iters = [iter(m[0]) for m in models]
+    t0 = time.perf_counter()
+    for f, frames in enumerate(zip(*iters, strict=False)):
+        if a.frames and f >= a.frames:
+            break
+        if f < f0:
+            continue
+        if f > f0:
+            vel = vel + rng.normal(0.0, a.sigma_a, vel.shape)
+            pos = pos + vel + rng.normal(0.0, a.sigma_p, pos.shape)
+            hd = hd + rng.normal(0.0, a.sigma_h, hd.shape)
+            hd /= np.linalg.norm(hd, axis=-1, keepdims=True)
+        w = np.ones((n, P))
+        pred_pos = pos.mean(axis=1)
+        pred_head = head[:, None]
+        for cam, frame, (_, pv, bg) in zip(group.cameras, frames, models, strict=True):
+            _, labels, _, _ = detect_frame(
+                frame, bg, pv["polarity"], pv["threshold"], pv["min_area_px"], MAX_FOREGROUND
+            )
+            c, major, minor, angle = body_ellipses(cam, pos, hd, length, width)
+            pc, pmaj, pmin, pang = body_ellipses(
+                cam, pred_pos[:, None], pred_head, length, width
+            )
+            th = np.radians(pang[:, 0])
+            others = []
+            for i in range(n):
+                o = np.arange(n) != i
+                others.append(
+                    (pc[o, 0], np.cos(th[o]), np.sin(th[o]), 0.5 * pmaj[o], 0.5 * pmin[o])
+                )
+            cov = coverage(labels.astype(np.int32), c, major, minor, angle, unit, others)
+            w *= (cov + 1e-3) ** a.power
+        w /= w.sum(axis=1, keepdims=True)
+        est_pos = (w[..., None] * pos).sum(axis=1)
+        est_vel = (w[..., None] * vel).sum(axis=1)
+        # the heavier particles' axis, its sign aligned with the current heading
+        sgn = np.sign(np.einsum("npk,nk->np", hd, head))
+        hmean = (w[..., None] * hd * np.where(sgn == 0, 1.0, sgn)[..., None]).sum(axis=1)
+        head = hmean / np.maximum(np.linalg.norm(hmean, axis=1, keepdims=True), 1e-9)
+        for i in range(n):
+            rows.append((f, i, *est_pos[i]))
+        idx = systematic_resample(w, rng)
+        pos = np.take_along_axis(pos, idx[..., None], axis=1)
+        vel = np.take_along_axis(vel, idx[..., None], axis=1)
+        hd = np.take_along_axis(hd, idx[..., None], axis=1)
+    dt = time.perf_counter() - t0
+    res = pd.DataFrame(rows, columns=["frame", "id", "x", "y", "z"])
+    if a.out:
+        res.to_csv(a.out, index=False)
+    last = int(res["frame"].max())
+    gt_r = gt[(gt["frame"] >= f0) & (gt["frame"] <= last)]
+    fu = fused[(fused["frame"] >= f0) & (fused["frame"] <= last)]
+    m3 = evaluate(res, gt_r, 10.0)
+    mf = evaluate(fu, gt_r, 10.0)
+    print(
+        f"{exp.name}, frames {f0}-{last}, {P} particles, sigma_a {a.sigma_a} mm/frame^2, "
+        f"seed {a.seed}; {len(res) / n / dt:.1f} frames/s"
+    )
+    print("| tracks | MOTA | IDF1 | ID switches | RMSE (mm) |")
+    print("|---|---|---|---|---|")
+    for name, m in (("3D particle filter (prototype)", m3), ("fuse3d (2D tracks)", mf)):
+        print(
+            f"| {name} | {m['mota']:.3f} | {m['idf1']:.3f} | {m['num_switches']} "
+            f"| {m['rmse']:.2f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
