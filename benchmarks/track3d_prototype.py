@@ -72,6 +72,7 @@ def body_ellipses(cam, pos, heading, length, width):
 def coverage(labels, centre, major, minor, angle, unit, others):
     """Per particle, the share of its ellipse on foreground (eq. 8), shared points discounted.
 
+    Returns that share (n, P) and the share on foreground that no other fish covers.
     ``others``: per fish, the other fish's predicted ellipses ``(centres (J, 2), cos, sin,
     half_major, half_minor)``.
     """
@@ -93,7 +94,7 @@ def coverage(labels, centre, major, minor, angle, unit, others):
         s = np.ones((P, m))
         s[on] = 1.0 / (1.0 + k)
         share[i] = s
-    return (fg * share).mean(axis=2)
+    return (fg * share).mean(axis=2), (fg * (share == 1.0)).mean(axis=2)
 
 
 def headings(vel, fallback, min_speed):
@@ -117,11 +118,18 @@ def main() -> None:
     ap.add_argument("--min-speed", type=float, default=0.3, help="mm/frame, for the heading")
     ap.add_argument("--points", type=int, default=48, help="sample points per ellipse")
     ap.add_argument("--out", type=Path, help="also write the 3D tracks here")
+    ap.add_argument(
+        "--lost-cover", type=float, default=0.2, help="a fish is lost below this in a view"
+    )
+    ap.add_argument("--lost-frames", type=int, default=3, help="... for this many frames")
+    ap.add_argument("--gate-mm", type=float, default=5.0, help="blob pairing ray distance")
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
     os.environ.setdefault("TQDM_DISABLE", "1")
     logging.disable(logging.INFO)
     from zf3d.detect import detect_frame
+    from zf3d.fuse3d import associate
+    from zf3d.camera import closest_point_to_rays
     from zf3d.evaluate import evaluate
     from zf3d.fuse3d import fuse
     from zf3d.io.calibration import read_calibration
@@ -180,6 +188,8 @@ def main() -> None:
     rows = []
     est_pos, est_vel = pos[:, 0].copy(), vel[:, 0].copy()
     iters = [iter(m[0]) for m in models]
+    low = np.zeros(n, int)  # frames in a row a fish has been lost
+    n_restart = 0
     t0 = time.perf_counter()
     for f, frames in enumerate(zip(*iters, strict=False)):
         if a.frames and f >= a.frames:
@@ -192,12 +202,15 @@ def main() -> None:
             hd = hd + rng.normal(0.0, a.sigma_h, hd.shape)
             hd /= np.linalg.norm(hd, axis=-1, keepdims=True)
         w = np.ones((n, P))
+        covs, owns, blobs_v, labels_v = [], [], [], []
         pred_pos = pos.mean(axis=1)
         pred_head = head[:, None]
         for cam, frame, (_, pv, bg) in zip(group.cameras, frames, models, strict=True):
-            _, labels, _, _ = detect_frame(
+            _, labels, blobs, _ = detect_frame(
                 frame, bg, pv["polarity"], pv["threshold"], pv["min_area_px"], MAX_FOREGROUND
             )
+            blobs_v.append(blobs)
+            labels_v.append(labels)
             c, major, minor, angle = body_ellipses(cam, pos, hd, length, width)
             pc, pmaj, pmin, pang = body_ellipses(
                 cam, pred_pos[:, None], pred_head, length, width
@@ -209,8 +222,10 @@ def main() -> None:
                 others.append(
                     (pc[o, 0], np.cos(th[o]), np.sin(th[o]), 0.5 * pmaj[o], 0.5 * pmin[o])
                 )
-            cov = coverage(labels.astype(np.int32), c, major, minor, angle, unit, others)
+            cov, own = coverage(labels.astype(np.int32), c, major, minor, angle, unit, others)
             w *= (cov + 1e-3) ** a.power
+            covs.append(cov)
+            owns.append(own)
         w /= w.sum(axis=1, keepdims=True)
         est_pos = (w[..., None] * pos).sum(axis=1)
         est_vel = (w[..., None] * vel).sum(axis=1)
@@ -218,6 +233,56 @@ def main() -> None:
         sgn = np.sign(np.einsum("npk,nk->np", hd, head))
         hmean = (w[..., None] * hd * np.where(sgn == 0, 1.0, sgn)[..., None]).sum(axis=1)
         head = hmean / np.maximum(np.linalg.norm(hmean, axis=1, keepdims=True), 1e-9)
+        # A fish whose particles cover little foreground in some view for several frames,
+        # or that sits on another fish (the lighter of the two), is lost: it re-starts on
+        # a pairing of blobs that no fish explains.
+        est_cov = np.stack([(w * c).sum(axis=1) for c in covs])  # (views, n)
+        est_own = np.stack([(w * c).sum(axis=1) for c in owns])
+        # no foreground in a view, or only other fish's in every view (a ghost)
+        lost = (est_cov.min(axis=0) < a.lost_cover) | (est_own.max(axis=0) < a.lost_cover)
+        dd = np.linalg.norm(est_pos[:, None] - est_pos[None], axis=-1)
+        np.fill_diagonal(dd, np.inf)
+        strength = est_cov.min(axis=0)
+        for i, j in zip(*np.nonzero(dd < 2.0), strict=True):
+            if i < j:
+                lost[i if strength[i] < strength[j] else j] = True
+        low = np.where(lost, low + 1, 0)
+        out = np.flatnonzero(low >= a.lost_frames)
+        if out.size:
+            keep = np.setdiff1d(np.arange(n), out)
+            free = []
+            for cam, blobs, labels in zip(group.cameras, blobs_v, labels_v, strict=True):
+                h, wd = labels.shape
+                ok = np.ones(len(blobs), bool)
+                if keep.size:
+                    uv = np.rint(cam.project(est_pos[keep])).astype(int)
+                    inside = (uv[:, 0] >= 0) & (uv[:, 0] < wd) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+                    lab = labels[uv[inside, 1], uv[inside, 0]]
+                    ok[lab[lab > 0] - 1] = False  # blobs a tracked fish lies in
+                free.append(np.column_stack([blobs["x"], blobs["y"]])[ok])
+            pairs = associate(group, free, a.gate_mm) if all(len(x) for x in free) else []
+            if len(pairs):
+                pairs = pairs[(pairs >= 0).all(axis=1)]
+            if len(pairs):
+                o_d = [
+                    group.cameras[v].rays(free[v][pairs[:, v]]) for v in range(len(free))
+                ]
+                o = np.stack([x[0] for x in o_d])
+                d = np.stack([x[1] for x in o_d])
+                pts = closest_point_to_rays(o, d)
+                from scipy.optimize import linear_sum_assignment
+
+                cost = np.linalg.norm(est_pos[out][:, None] - pts[None], axis=-1)
+                r, c = linear_sum_assignment(cost)
+                for i, k in zip(out[r], c, strict=True):
+                    pos[i] = pts[k] + rng.normal(0.0, 1.0, (P, 3))
+                    vel[i] = rng.normal(0.0, a.sigma_a, (P, 3))
+                    u = rng.normal(0.0, 1.0, (P, 3))
+                    hd[i] = u / np.linalg.norm(u, axis=1, keepdims=True)
+                    w[i] = 1.0 / P
+                    est_pos[i] = pts[k]
+                    low[i] = 0
+                    n_restart += 1
         for i in range(n):
             rows.append((f, i, *est_pos[i]))
         idx = systematic_resample(w, rng)
@@ -235,7 +300,7 @@ def main() -> None:
     mf = evaluate(fu, gt_r, 10.0)
     print(
         f"{exp.name}, frames {f0}-{last}, {P} particles, sigma_a {a.sigma_a} mm/frame^2, "
-        f"seed {a.seed}; {len(res) / n / dt:.1f} frames/s"
+        f"seed {a.seed}; {len(res) / n / dt:.1f} frames/s; {n_restart} re-starts"
     )
     print("| tracks | MOTA | IDF1 | ID switches | RMSE (mm) |")
     print("|---|---|---|---|---|")
