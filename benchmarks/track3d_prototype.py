@@ -123,15 +123,22 @@ def main() -> None:
     )
     ap.add_argument("--lost-frames", type=int, default=3, help="... for this many frames")
     ap.add_argument("--gate-mm", type=float, default=5.0, help="blob pairing ray distance")
+    ap.add_argument(
+        "--stitch-mm",
+        type=float,
+        default=0.0,
+        help="re-decide identities across encounters closer than this (zf3d.stitch); 0: off",
+    )
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
     os.environ.setdefault("TQDM_DISABLE", "1")
     logging.disable(logging.INFO)
-    from zf3d.detect import detect_frame
-    from zf3d.fuse3d import associate
+    from scipy.optimize import linear_sum_assignment
+
     from zf3d.camera import closest_point_to_rays
+    from zf3d.detect import detect_frame
     from zf3d.evaluate import evaluate
-    from zf3d.fuse3d import fuse
+    from zf3d.fuse3d import associate, fuse
     from zf3d.io.calibration import read_calibration
     from zf3d.io.video import FrameSource
     from zf3d.track2d import (
@@ -186,7 +193,7 @@ def main() -> None:
     hd = np.repeat(head[:, None], P, axis=1)  # each particle's body direction
     unit = unit_disc_points(a.points)
     rows = []
-    est_pos, est_vel = pos[:, 0].copy(), vel[:, 0].copy()
+    est_pos = pos[:, 0].copy()
     iters = [iter(m[0]) for m in models]
     low = np.zeros(n, int)  # frames in a row a fish has been lost
     n_restart = 0
@@ -212,9 +219,7 @@ def main() -> None:
             blobs_v.append(blobs)
             labels_v.append(labels)
             c, major, minor, angle = body_ellipses(cam, pos, hd, length, width)
-            pc, pmaj, pmin, pang = body_ellipses(
-                cam, pred_pos[:, None], pred_head, length, width
-            )
+            pc, pmaj, pmin, pang = body_ellipses(cam, pred_pos[:, None], pred_head, length, width)
             th = np.radians(pang[:, 0])
             others = []
             for i in range(n):
@@ -228,7 +233,6 @@ def main() -> None:
             owns.append(own)
         w /= w.sum(axis=1, keepdims=True)
         est_pos = (w[..., None] * pos).sum(axis=1)
-        est_vel = (w[..., None] * vel).sum(axis=1)
         # the heavier particles' axis, its sign aligned with the current heading
         sgn = np.sign(np.einsum("npk,nk->np", hd, head))
         hmean = (w[..., None] * hd * np.where(sgn == 0, 1.0, sgn)[..., None]).sum(axis=1)
@@ -264,14 +268,10 @@ def main() -> None:
             if len(pairs):
                 pairs = pairs[(pairs >= 0).all(axis=1)]
             if len(pairs):
-                o_d = [
-                    group.cameras[v].rays(free[v][pairs[:, v]]) for v in range(len(free))
-                ]
+                o_d = [group.cameras[v].rays(free[v][pairs[:, v]]) for v in range(len(free))]
                 o = np.stack([x[0] for x in o_d])
                 d = np.stack([x[1] for x in o_d])
                 pts = closest_point_to_rays(o, d)
-                from scipy.optimize import linear_sum_assignment
-
                 cost = np.linalg.norm(est_pos[out][:, None] - pts[None], axis=-1)
                 r, c = linear_sum_assignment(cost)
                 for i, k in zip(out[r], c, strict=True):
@@ -291,6 +291,17 @@ def main() -> None:
         hd = np.take_along_axis(hd, idx[..., None], axis=1)
     dt = time.perf_counter() - t0
     res = pd.DataFrame(rows, columns=["frame", "id", "x", "y", "z"])
+    if a.stitch_mm > 0:
+        from zf3d.stitch import stitch
+
+        xyz = res[["x", "y", "z"]].to_numpy().reshape(-1, n, 3)
+        d = np.linalg.norm(xyz[:, :, None] - xyz[:, None], axis=-1)
+        d[:, np.arange(n), np.arange(n)] = np.inf
+        alone = (d.min(axis=2) >= a.stitch_mm).ravel()
+        df = res.assign(n_in_blob=np.where(alone, 1, 2), coasting=False, major=np.nan)
+        res = stitch(df, None, ("x", "y", "z"), complete=True, filtered=True)[
+            ["frame", "id", "x", "y", "z"]
+        ]
     if a.out:
         res.to_csv(a.out, index=False)
     last = int(res["frame"].max())
