@@ -19,7 +19,7 @@ tracks) at the first frame; everything after that from the videos. Scores with
 
 Usage::
 
-    python benchmarks/track3d_prototype.py DIR [--tracker-seed 0] [--seed 0] [--particles 300]
+    python benchmarks/track3d_prototype.py DIR [--tracker-seed 0] [--seed 0] [--particles 500] [--power 8]
         [--frames N] [--sigma-a 0.5]
 """
 
@@ -109,12 +109,12 @@ def main() -> None:
     ap.add_argument("experiment", type=Path)
     ap.add_argument("--tracker-seed", type=int, default=0, help="cached 2D tracks for the start")
     ap.add_argument("--seed", type=int, default=0, help="the filter's random generator")
-    ap.add_argument("--particles", type=int, default=300)
+    ap.add_argument("--particles", type=int, default=500)
     ap.add_argument("--frames", type=int, default=0, help="0: all")
     ap.add_argument("--sigma-a", type=float, default=0.5, help="mm/frame^2")
     ap.add_argument("--sigma-p", type=float, default=0.3, help="mm per frame")
     ap.add_argument("--sigma-h", type=float, default=0.15, help="heading noise per frame, rad")
-    ap.add_argument("--power", type=float, default=1.0, help="weight = coverage ** power")
+    ap.add_argument("--power", type=float, default=8.0, help="weight = coverage ** power")
     ap.add_argument("--min-speed", type=float, default=0.3, help="mm/frame, for the heading")
     ap.add_argument("--points", type=int, default=48, help="sample points per ellipse")
     ap.add_argument("--out", type=Path, help="also write the 3D tracks here")
