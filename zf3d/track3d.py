@@ -1,0 +1,332 @@
+"""One particle filter per fish in 3D, weighted by every view's foreground at once.
+
+The paper's filter (eq. 8: a particle's weight is the share of its predicted ellipse on
+foreground) lifted to 3D: each fish is a set of particles over its 3D position, velocity
+and body direction; a particle's body (the fish's length and width along its direction)
+is projected into every calibrated view as an ellipse, and its weight is the product over
+the views of that share. A fish merged with others in one view is told apart by the
+other view, with no 2D tracking and no cross-view pairing step.
+
+Pure numpy core (plus the compiled ellipse kernels of :mod:`zf3d.kernels`): label images
+in, a 3D track table out. Not yet a stage of the workflow; ``benchmarks/
+track3d_prototype.py`` drives it from videos and measures it against :mod:`zf3d.fuse3d`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+
+from zf3d.camera import CameraGroup, closest_point_to_rays
+from zf3d.errors import Zf3dError
+from zf3d.kernels import ellipse_cover_counts, ellipse_labels
+from zf3d.track2d import systematic_resample, unit_disc_points
+
+log = logging.getLogger(__name__)
+
+DEFAULTS = {
+    "particles": 500,
+    "power": 8.0,  # weight = (share on foreground) ** power, per view
+    "sigma_a_mm": 0.5,  # white-noise acceleration, mm/frame^2
+    "sigma_p_mm": 0.3,  # position noise, mm per frame
+    "sigma_heading_rad": 0.15,  # body direction random walk, rad per frame
+    "points": 48,  # sample points per ellipse
+    "lost_cover": 0.2,  # a fish covering less than this share in a view is lost ...
+    "lost_frames": 3,  # ... after this many frames in a row
+    "duplicate_mm": 2.0,  # the lighter of two fish this close is lost
+    "gate_mm": 5.0,  # blob pairings for a re-start: ray distance
+}
+_FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
+START_MIN_SPEED_MM = 0.3  # a fish slower than this (mm/frame) at the start: direction +x
+
+
+def body_ellipses(cam, pos: np.ndarray, heading: np.ndarray, length, width):
+    """Project fish bodies into one view as ellipses.
+
+    Parameters
+    ----------
+    cam : zf3d.camera.Camera
+    pos, heading : ndarray, shape (n, P, 3)
+        Body centres (mm) and unit body directions of ``P`` particles of ``n`` fish.
+    length, width : ndarray, shape (n,)
+        Body length and width, mm.
+
+    Returns
+    -------
+    centre : ndarray, shape (n, P, 2)
+        px.
+    major, minor : ndarray, shape (n,)
+        Full axes, px: the projected body's length and width (median over the particles;
+        the major never shorter than the minor).
+    angle : ndarray, shape (n, P)
+        Direction of the major axis, deg.
+    """
+    n, P, _ = pos.shape
+    half = (0.5 * np.asarray(length, float))[:, None, None] * heading
+    c = cam.project(pos.reshape(-1, 3)).reshape(n, P, 2)
+    h = cam.project((pos + half).reshape(-1, 3)).reshape(n, P, 2)
+    t = cam.project((pos - half).reshape(-1, 3)).reshape(n, P, 2)
+    d = h - t
+    angle = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    depth = np.linalg.norm(pos - cam.center, axis=-1)
+    major = np.median(np.linalg.norm(d, axis=-1), axis=1)
+    minor = np.median(np.asarray(width, float)[:, None] * cam.K[0, 0] / depth, axis=1)
+    return c, np.maximum(major, minor), minor, angle
+
+
+def coverage(
+    labels: np.ndarray,
+    centre: np.ndarray,
+    major: np.ndarray,
+    minor: np.ndarray,
+    angle: np.ndarray,
+    unit: np.ndarray,
+    others: list,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each particle's share of its ellipse on foreground (eq. 8), shared points discounted.
+
+    Parameters
+    ----------
+    labels : ndarray, shape (h, w), int32
+        One view's label image (0 = background).
+    centre, major, minor, angle
+        As returned by :func:`body_ellipses`.
+    unit : ndarray, shape (m, 2)
+        Sample points in the unit disc.
+    others : list of tuple
+        Per fish, the other fish's predicted ellipses ``(centres (J, 2) px, cos (J,),
+        sin (J,), half_major (J,), half_minor (J,))``; a foreground point that ``k`` of
+        them contain counts ``1 / (1 + k)``.
+
+    Returns
+    -------
+    share : ndarray, shape (n, P)
+        In [0, 1].
+    own : ndarray, shape (n, P)
+        The share on foreground that no other fish's ellipse contains.
+    """
+    lab, pts = ellipse_labels(centre, major, minor, angle, unit, labels, points=True)
+    fg = (lab > 0).astype(np.float64)
+    n, P, m = lab.shape
+    weight = np.ones_like(fg)
+    for i in range(n):
+        c, co, si, ha, hb = others[i]
+        on = fg[i] > 0
+        if not len(c) or not on.any():
+            continue
+        q = pts[i][on]
+        k = ellipse_cover_counts(q[:, 0], q[:, 1], c, co, si, ha, hb)
+        wi = np.ones((P, m))
+        wi[on] = 1.0 / (1.0 + k)
+        weight[i] = wi
+    return (fg * weight).mean(axis=2), (fg * (weight == 1.0)).mean(axis=2)
+
+
+class ParticleFilter3D:
+    """The filters of ``n`` fish, stepped one frame at a time over every view's labels.
+
+    Parameters
+    ----------
+    group : CameraGroup
+        Calibrated cameras, view order of the label images.
+    start : ndarray, shape (n, 3)
+        Positions at the first frame, mm.
+    velocity : ndarray, shape (n, 3)
+        Velocities there, mm per frame.
+    length, width : ndarray, shape (n,)
+        Body sizes, mm (> 0).
+    params : dict, optional
+        See :data:`DEFAULTS`.
+    rng : numpy.random.Generator
+    """
+
+    def __init__(self, group: CameraGroup, start, velocity, length, width, params, rng):
+        self.p = {**DEFAULTS, **(params or {})}
+        start = np.asarray(start, float)
+        if start.ndim != 2 or start.shape[1] != 3 or not np.isfinite(start).all():
+            raise Zf3dError(
+                f"track3d: start positions must be finite, shape (n_fish, 3); got {start.shape}"
+            )
+        self.length = np.asarray(length, float)
+        self.width = np.asarray(width, float)
+        if not (np.isfinite(self.length).all() and (self.length > 0).all()):
+            raise Zf3dError(f"track3d: body lengths must be > 0 mm; got {self.length}")
+        if not (np.isfinite(self.width).all() and (self.width > 0).all()):
+            raise Zf3dError(f"track3d: body widths must be > 0 mm; got {self.width}")
+        self.group, self.rng = group, rng
+        self.n, P = len(start), int(self.p["particles"])
+        self.pos = np.repeat(start[:, None], P, axis=1)
+        self.vel = np.repeat(np.asarray(velocity, float)[:, None], P, axis=1)
+        speed = np.linalg.norm(self.vel[:, 0], axis=1, keepdims=True)
+        head = np.where(
+            speed > START_MIN_SPEED_MM, self.vel[:, 0] / np.maximum(speed, 1e-12), [1.0, 0.0, 0.0]
+        )
+        self.head = head  # (n, 3): each fish's body direction
+        self.hd = np.repeat(head[:, None], P, axis=1)  # (n, P, 3): each particle's
+        self.estimate = start.copy()
+        self.unit = unit_disc_points(int(self.p["points"]))
+        self.low = np.zeros(self.n, int)  # frames in a row a fish has been lost
+        self.restarts = 0
+        self._first = True
+
+    def _predict(self) -> None:
+        p, rng = self.p, self.rng
+        self.vel = self.vel + rng.normal(0.0, p["sigma_a_mm"], self.vel.shape)
+        self.pos = self.pos + self.vel + rng.normal(0.0, p["sigma_p_mm"], self.pos.shape)
+        self.hd = self.hd + rng.normal(0.0, p["sigma_heading_rad"], self.hd.shape)
+        self.hd /= np.linalg.norm(self.hd, axis=-1, keepdims=True)
+
+    def step(self, labels: list[np.ndarray], blobs: list[np.ndarray] | None = None) -> np.ndarray:
+        """Advance one frame.
+
+        Parameters
+        ----------
+        labels : list of ndarray, each (h, w), int32
+            Every view's label image (0 = background, ``k`` = blob k).
+        blobs : list of ndarray, each (k, 2), optional
+            Every view's blob centres, px (row ``k - 1`` for label ``k``): a lost fish
+            re-starts on a pairing of blobs that no fish lies in.
+
+        Returns
+        -------
+        ndarray, shape (n, 3)
+            The estimated positions, mm.
+        """
+        p, n = self.p, self.n
+        if len(labels) != len(self.group):
+            raise Zf3dError(f"track3d: {len(labels)} label images for {len(self.group)} views")
+        if not self._first:
+            self._predict()
+        self._first = False
+        w = np.ones(self.pos.shape[:2])
+        shares, owns = [], []
+        pred = self.pos.mean(axis=1)[:, None]
+        for cam, lab in zip(self.group.cameras, labels, strict=True):
+            c, major, minor, angle = body_ellipses(cam, self.pos, self.hd, self.length, self.width)
+            pc, pmaj, pmin, pang = body_ellipses(
+                cam, pred, self.head[:, None], self.length, self.width
+            )
+            th = np.radians(pang[:, 0])
+            others = []
+            for i in range(n):
+                o = np.arange(n) != i
+                others.append(
+                    (pc[o, 0], np.cos(th[o]), np.sin(th[o]), 0.5 * pmaj[o], 0.5 * pmin[o])
+                )
+            share, own = coverage(
+                np.ascontiguousarray(lab, dtype=np.int32), c, major, minor, angle, self.unit, others
+            )
+            w *= (share + _FLOOR) ** p["power"]
+            shares.append(share)
+            owns.append(own)
+        w /= w.sum(axis=1, keepdims=True)
+        self.estimate = (w[..., None] * self.pos).sum(axis=1)
+        # the heavier particles' body axis, its sign aligned with the fish's
+        sgn = np.sign(np.einsum("npk,nk->np", self.hd, self.head))
+        hm = (w[..., None] * self.hd * np.where(sgn == 0, 1.0, sgn)[..., None]).sum(axis=1)
+        self.head = hm / np.maximum(np.linalg.norm(hm, axis=1, keepdims=True), 1e-12)
+        self._lost(w, shares, owns, labels, blobs)
+        idx = systematic_resample(w, self.rng)
+        for name in ("pos", "vel", "hd"):
+            setattr(self, name, np.take_along_axis(getattr(self, name), idx[..., None], axis=1))
+        return self.estimate.copy()
+
+    def _lost(self, w, shares, owns, labels, blobs) -> None:
+        """Count lost frames; re-start the fish lost long enough on a free blob pairing."""
+        p, n = self.p, self.n
+        share = np.stack([(w * s).sum(axis=1) for s in shares])  # (views, n)
+        own = np.stack([(w * s).sum(axis=1) for s in owns])
+        # no foreground in a view, or only other fish's in every view (a ghost)
+        lost = (share.min(axis=0) < p["lost_cover"]) | (own.max(axis=0) < p["lost_cover"])
+        d = np.linalg.norm(self.estimate[:, None] - self.estimate[None], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        strength = share.min(axis=0)
+        for i, j in zip(*np.nonzero(d < p["duplicate_mm"]), strict=True):
+            if i < j:
+                lost[i if strength[i] < strength[j] else j] = True
+        self.low = np.where(lost, self.low + 1, 0)
+        out = np.flatnonzero(self.low >= p["lost_frames"])
+        if not out.size or blobs is None:
+            return
+        pts = self._free_points(np.setdiff1d(np.arange(n), out), labels, blobs)
+        if not len(pts):
+            return
+        cost = np.linalg.norm(self.estimate[out][:, None] - pts[None], axis=-1)
+        r, c = linear_sum_assignment(cost)
+        P = self.pos.shape[1]
+        for i, k in zip(out[r], c, strict=True):
+            self.pos[i] = pts[k] + self.rng.normal(0.0, 1.0, (P, 3))
+            self.vel[i] = self.rng.normal(0.0, p["sigma_a_mm"], (P, 3))
+            u = self.rng.normal(0.0, 1.0, (P, 3))
+            self.hd[i] = u / np.linalg.norm(u, axis=1, keepdims=True)
+            w[i] = 1.0 / P
+            self.estimate[i] = pts[k]
+            self.low[i] = 0
+            self.restarts += 1
+            log.debug("track3d: fish %d re-started at %s", i, np.round(pts[k], 1))
+
+    def _free_points(self, keep, labels, blobs) -> np.ndarray:
+        """3D points of blob pairings (ray distance < ``gate_mm``) that no kept fish lies in."""
+        from zf3d.fuse3d import associate
+
+        free = []
+        for cam, lab, b in zip(self.group.cameras, labels, blobs, strict=True):
+            h, wd = lab.shape
+            ok = np.ones(len(b), bool)
+            if keep.size:
+                uv = np.rint(cam.project(self.estimate[keep])).astype(int)
+                inside = (uv[:, 0] >= 0) & (uv[:, 0] < wd) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+                hit = lab[uv[inside, 1], uv[inside, 0]]
+                ok[hit[hit > 0] - 1] = False
+            free.append(np.asarray(b, float).reshape(-1, 2)[ok])
+        if not all(len(x) for x in free):
+            return np.zeros((0, 3))
+        pairs = associate(self.group, free, self.p["gate_mm"])
+        pairs = pairs[(pairs >= 0).all(axis=1)] if len(pairs) else pairs
+        if not len(pairs):
+            return np.zeros((0, 3))
+        rays = [self.group.cameras[v].rays(free[v][pairs[:, v]]) for v in range(len(free))]
+        return closest_point_to_rays(np.stack([r[0] for r in rays]), np.stack([r[1] for r in rays]))
+
+
+def track_labels(
+    group: CameraGroup,
+    frames,
+    start: np.ndarray,
+    velocity: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    params: dict | None,
+    rng: np.random.Generator,
+    first_frame: int = 0,
+) -> pd.DataFrame:
+    """Track ``n`` fish through a sequence of label images.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    frames : iterable of tuple
+        Per frame ``(labels, blobs)``: lists over the views as :meth:`ParticleFilter3D.step`
+        takes them (``blobs`` may be None).
+    start, velocity, length, width, params, rng
+        As :class:`ParticleFilter3D`.
+    first_frame : int
+        Frame number of the first item.
+
+    Returns
+    -------
+    DataFrame
+        ``frame, id, x, y, z`` (mm), one row per fish and frame; ``id`` is the row of
+        ``start``.
+    """
+    pf = ParticleFilter3D(group, start, velocity, length, width, params, rng)
+    rows = []
+    for k, (labels, blobs) in enumerate(frames):
+        est = pf.step(labels, blobs)
+        f = first_frame + k
+        rows.extend((f, i, *est[i]) for i in range(len(est)))
+    log.info("track3d: %d frames, %d re-starts", len(rows) // max(pf.n, 1), pf.restarts)
+    return pd.DataFrame(rows, columns=["frame", "id", "x", "y", "z"])
