@@ -1,0 +1,172 @@
+"""The 3D particle filter (zf3d.track3d): projection, weights, identities, errors."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from zf3d.camera import Camera, CameraGroup
+from zf3d.errors import Zf3dError
+from zf3d.synth import TANK_MM, scene_cameras
+from zf3d.track2d import unit_disc_points
+from zf3d.track3d import ParticleFilter3D, body_ellipses, coverage, track_labels
+
+LENGTH, WIDTH = 33.0, 5.0  # mm
+
+
+def _pinhole(f=900.0, size=(640, 512)) -> Camera:
+    K = np.array([[f, 0, (size[0] - 1) / 2], [0, f, (size[1] - 1) / 2], [0, 0, 1.0]])
+    return Camera("top", K, np.zeros(5), np.eye(3), np.zeros(3), size)
+
+
+def test_body_ellipses_of_a_fish_across_the_view():
+    cam = _pinhole()
+    pos = np.array([[[10.0, -5.0, 600.0]]])
+    heading = np.array([[[1.0, 0.0, 0.0]]])
+    c, major, minor, angle = body_ellipses(cam, pos, heading, [LENGTH], [WIDTH])
+    np.testing.assert_allclose(c[0, 0], cam.project(pos[0])[0])
+    np.testing.assert_allclose(major, [900.0 * LENGTH / 600.0], rtol=1e-9)
+    np.testing.assert_allclose(minor, [900.0 * WIDTH / np.linalg.norm(pos[0, 0])], rtol=1e-9)
+    assert abs(angle[0, 0]) < 1e-9
+    # seen end-on the body is no longer than it is wide
+    _, major, minor, _ = body_ellipses(cam, pos, np.array([[[0.0, 0.0, 1.0]]]), [LENGTH], [WIDTH])
+    assert major[0] == pytest.approx(minor[0])
+
+
+def _labels_with(ellipses, size=(640, 512)):
+    """A label image with filled ellipses ``(cx, cy, major, minor, angle_deg)``, one blob each."""
+    mask = np.zeros(size[::-1], np.uint8)
+    for cx, cy, a, b, ang in ellipses:
+        cv2.ellipse(mask, ((cx, cy), (a, b), ang), 1, -1)
+    _, lab = cv2.connectedComponents(mask)
+    return lab.astype(np.int32)
+
+
+def test_coverage_against_a_pixel_count():
+    unit = unit_disc_points(48)
+    lab = _labels_with([(200.0, 150.0, 50.0, 8.0, 30.0)])
+    centre = np.array([[[200.0, 150.0], [200.0, 154.0], [260.0, 150.0]]])
+    angle = np.array([[30.0, 30.0, 30.0]])
+    none = [(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))]
+    share, own = coverage(lab, centre, np.array([50.0]), np.array([8.0]), angle, unit, none)
+    # brute force: the same sample points, rounded to pixels, looked up one by one
+    th = np.radians(30.0)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    pts = (unit * [25.0, 4.0]) @ rot.T
+    for k in range(3):
+        xy = np.floor(centre[0, k] + pts + 0.5).astype(int)
+        expect = np.mean(lab[xy[:, 1], xy[:, 0]] > 0)
+        assert share[0, k] == pytest.approx(expect, abs=1.5 / len(unit))
+    assert share[0, 0] > 0.95 and share[0, 2] == 0.0
+    np.testing.assert_array_equal(share, own)  # no other fish: nothing is shared
+    # another fish's ellipse on the same pixels: each point counts half, none is its own
+    other = [(np.array([[200.0, 150.0]]), [np.cos(th)], [np.sin(th)], [25.0], [4.0])]
+    share2, own2 = coverage(lab, centre[:, :1], np.array([50.0]), np.array([8.0]), angle[:, :1],
+                            unit, other)  # fmt: skip
+    assert share2[0, 0] == pytest.approx(0.5 * share[0, 0], abs=0.03)
+    assert own2[0, 0] < 0.05
+
+
+def _scene(frames=60):
+    """Two fish that meet one above the other in the top view and turn back.
+
+    In the top view (x, y of the tank) they swim towards each other along x at one y,
+    overlap for 10 frames and each returns the way it came: a constant-velocity guess
+    would exchange them. They are 20 mm apart in depth, which the front view sees.
+    Returns the cameras, the true 3D centres (frames, 2, 3) and the body directions.
+    """
+    group, R_tank, t_tank = scene_cameras((640, 512))
+    tx, ty, tz = TANK_MM
+    x = np.concatenate([np.linspace(-25, 0, 25), np.zeros(10), np.linspace(0, -25, 25)])
+    x = x[:frames]
+    tank = np.zeros((frames, 2, 3))
+    mid_y, mid_z = np.full(frames, ty / 2), np.full(frames, tz / 2)
+    tank[:, 0] = np.column_stack([tx / 2 + x - 1.0, mid_y, mid_z - 10])
+    tank[:, 1] = np.column_stack([tx / 2 - x + 1.0, mid_y, mid_z + 10])
+    world = tank @ R_tank.T + t_tank
+    heading = np.broadcast_to(R_tank @ np.array([1.0, 0.0, 0.0]), (frames, 2, 3))
+    return group, world, heading
+
+
+def _render(group, world, heading):
+    """Per frame, every view's label image and blob centres, drawn from the fish bodies."""
+    out = []
+    for f in range(len(world)):
+        labels, centres = [], []
+        for cam in group.cameras:
+            c, major, minor, angle = body_ellipses(
+                cam, world[f][:, None], heading[f][:, None], [LENGTH] * 2, [WIDTH] * 2
+            )
+            ell = [(*c[i, 0], major[i], minor[i], angle[i, 0]) for i in range(2)]
+            lab = _labels_with(ell)
+            labels.append(lab)
+            n_lab = lab.max()
+            centres.append(
+                np.array([np.argwhere(lab == k)[:, ::-1].mean(axis=0) for k in range(1, n_lab + 1)])
+            )
+        out.append((labels, centres))
+    return out
+
+
+def test_the_other_view_keeps_the_identities_where_one_view_merges():
+    group, world, heading = _scene()
+    top = group.cameras[0].project(world.reshape(-1, 3)).reshape(world.shape[0], 2, 2)
+    front = group.cameras[1].project(world.reshape(-1, 3)).reshape(world.shape[0], 2, 2)
+    assert np.linalg.norm(top[:, 0] - top[:, 1], axis=1).min() < 6.0  # one above the other
+    assert np.linalg.norm(front[:, 0] - front[:, 1], axis=1).min() > 20.0  # apart
+    frames = _render(group, world, heading)
+    vel = world[1] - world[0]
+    out = track_labels(
+        group, frames, world[0], vel, [LENGTH] * 2, [WIDTH] * 2, {"particles": 300},
+        np.random.default_rng(0),
+    )  # fmt: skip
+    est = out.sort_values(["frame", "id"])[["x", "y", "z"]].to_numpy().reshape(-1, 2, 3)
+    err = np.linalg.norm(est - world, axis=-1)
+    swapped = np.linalg.norm(est - world[:, ::-1], axis=-1)
+    assert (err < swapped).all()  # every frame, each track nearer its own fish
+    assert err.max() < 5.0, err.max()  # the fish are 20 mm apart
+    assert np.median(err) < 1.0
+    # and the same seed gives the same tracks
+    again = track_labels(
+        group, frames, world[0], vel, [LENGTH] * 2, [WIDTH] * 2, {"particles": 300},
+        np.random.default_rng(0),
+    )  # fmt: skip
+    np.testing.assert_array_equal(out.to_numpy(), again.to_numpy())
+    # with the front view blank the top view alone does not hold them
+    blind = [([lab[0], np.zeros_like(lab[1])], None) for lab, _ in frames]
+    alone = track_labels(
+        group, blind, world[0], vel, [LENGTH] * 2, [WIDTH] * 2, {"particles": 300},
+        np.random.default_rng(0),
+    )  # fmt: skip
+    est = alone.sort_values(["frame", "id"])[["x", "y", "z"]].to_numpy().reshape(-1, 2, 3)
+    assert np.linalg.norm(est - world, axis=-1).max() > 20.0
+
+
+def test_a_lost_fish_restarts_on_the_blobs_no_fish_explains():
+    group, world, heading = _scene(20)
+    frames = _render(group, world, heading)
+    start = world[0].copy()
+    start[1] += [40.0, 0.0, 0.0]  # fish 1 starts far from its body: no foreground there
+    out = track_labels(
+        group, frames, start, np.zeros((2, 3)), [LENGTH] * 2, [WIDTH] * 2,
+        {"particles": 200, "lost_frames": 3}, np.random.default_rng(1),
+    )  # fmt: skip
+    est = out.sort_values(["frame", "id"])[["x", "y", "z"]].to_numpy().reshape(-1, 2, 3)
+    err = np.linalg.norm(est - world, axis=-1)
+    assert err[0, 1] > 30.0
+    assert err[-5:, 1].max() < 3.0  # re-started on its own blobs
+    assert err[:, 0].max() < 3.0  # the other fish kept
+
+
+def test_bad_input_is_an_error():
+    group, world, heading = _scene(2)
+    rng = np.random.default_rng(0)
+    with pytest.raises(Zf3dError, match="shape"):
+        ParticleFilter3D(group, world[0, :, :2], np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)
+    with pytest.raises(Zf3dError, match="lengths"):
+        ParticleFilter3D(group, world[0], np.zeros((2, 3)), [33, 0], [5, 5], {}, rng)
+    pf = ParticleFilter3D(group, world[0], np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)
+    with pytest.raises(Zf3dError, match="label images"):
+        pf.step([np.zeros((512, 640), np.int32)])
+    assert isinstance(group, CameraGroup)
