@@ -132,14 +132,13 @@ def main() -> None:
                 return
             if f < f0:
                 continue
-            labels, centres = [], []
+            labels = []
             for frame, (_, pv, bg) in zip(frames, models, strict=True):
-                _, lab, blobs, _ = detect_frame(
+                _, lab, _, _ = detect_frame(
                     frame, bg, pv["polarity"], pv["threshold"], pv["min_area_px"], MAX_FOREGROUND
                 )
                 labels.append(lab)
-                centres.append(np.column_stack([blobs["x"], blobs["y"]]))
-            yield labels, centres
+            yield labels
 
     t0 = time.perf_counter()
     res = track_labels(

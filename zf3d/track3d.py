@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 
+import cv2
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
@@ -40,6 +41,8 @@ DEFAULTS = {
     "gate_mm": 5.0,  # blob pairings for a re-start: ray distance
 }
 _FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
+COVER_SCALE = (1.2, 2.0)  # re-start: kept fish erase their bodies' ellipses this much larger
+FREE_MIN_SHARE = 0.3  # ... and what is left counts from this share of a fish's area
 START_MIN_SPEED_MM = 0.3  # a fish slower than this (mm/frame) at the start: direction +x
 
 
@@ -179,16 +182,13 @@ class ParticleFilter3D:
         self.hd = self.hd + rng.normal(0.0, p["sigma_heading_rad"], self.hd.shape)
         self.hd /= np.linalg.norm(self.hd, axis=-1, keepdims=True)
 
-    def step(self, labels: list[np.ndarray], blobs: list[np.ndarray] | None = None) -> np.ndarray:
+    def step(self, labels: list[np.ndarray]) -> np.ndarray:
         """Advance one frame.
 
         Parameters
         ----------
         labels : list of ndarray, each (h, w), int32
             Every view's label image (0 = background, ``k`` = blob k).
-        blobs : list of ndarray, each (k, 2), optional
-            Every view's blob centres, px (row ``k - 1`` for label ``k``): a lost fish
-            re-starts on a pairing of blobs that no fish lies in.
 
         Returns
         -------
@@ -228,13 +228,13 @@ class ParticleFilter3D:
         sgn = np.sign(np.einsum("npk,nk->np", self.hd, self.head))
         hm = (w[..., None] * self.hd * np.where(sgn == 0, 1.0, sgn)[..., None]).sum(axis=1)
         self.head = hm / np.maximum(np.linalg.norm(hm, axis=1, keepdims=True), 1e-12)
-        self._lost(w, shares, owns, labels, blobs)
+        self._lost(w, shares, owns, labels)
         idx = systematic_resample(w, self.rng)
         for name in ("pos", "vel", "hd"):
             setattr(self, name, np.take_along_axis(getattr(self, name), idx[..., None], axis=1))
         return self.estimate.copy()
 
-    def _lost(self, w, shares, owns, labels, blobs) -> None:
+    def _lost(self, w, shares, owns, labels) -> None:
         """Count lost frames; re-start the fish lost long enough on a free blob pairing."""
         p, n = self.p, self.n
         share = np.stack([(w * s).sum(axis=1) for s in shares])  # (views, n)
@@ -249,9 +249,9 @@ class ParticleFilter3D:
                 lost[i if strength[i] < strength[j] else j] = True
         self.low = np.where(lost, self.low + 1, 0)
         out = np.flatnonzero(self.low >= p["lost_frames"])
-        if not out.size or blobs is None:
+        if not out.size:
             return
-        pts = self._free_points(np.setdiff1d(np.arange(n), out), labels, blobs)
+        pts = self._free_points(np.setdiff1d(np.arange(n), out), out, labels)
         if not len(pts):
             return
         cost = np.linalg.norm(self.estimate[out][:, None] - pts[None], axis=-1)
@@ -268,20 +268,47 @@ class ParticleFilter3D:
             self.restarts += 1
             log.debug("track3d: fish %d re-started at %s", i, np.round(pts[k], 1))
 
-    def _free_points(self, keep, labels, blobs) -> np.ndarray:
-        """3D points of blob pairings (ray distance < ``gate_mm``) that no kept fish lies in."""
-        from zf3d.fuse3d import associate
+    def _free_points(self, keep, lost, labels) -> np.ndarray:
+        """3D points where foreground that no kept fish covers pairs across the views.
+
+        In every view the kept fish's projected bodies (enlarged by :data:`COVER_SCALE`)
+        are erased from the foreground; what is left in pieces of at least
+        :data:`FREE_MIN_SHARE` of a lost fish's projected area is paired across the views
+        by ray distance (``gate_mm``). A blob that holds a tracked fish and an untracked
+        one still offers the untracked one's part.
+        """
+        from zf3d.fuse3d import associate  # fuse3d imports tqdm and more: only here
 
         free = []
-        for cam, lab, b in zip(self.group.cameras, labels, blobs, strict=True):
-            h, wd = lab.shape
-            ok = np.ones(len(b), bool)
+        for cam, lab in zip(self.group.cameras, labels, strict=True):
+            fg = (np.asarray(lab) > 0).astype(np.uint8)
             if keep.size:
-                uv = np.rint(cam.project(self.estimate[keep])).astype(int)
-                inside = (uv[:, 0] >= 0) & (uv[:, 0] < wd) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-                hit = lab[uv[inside, 1], uv[inside, 0]]
-                ok[hit[hit > 0] - 1] = False
-            free.append(np.asarray(b, float).reshape(-1, 2)[ok])
+                c, major, minor, angle = body_ellipses(
+                    cam,
+                    self.estimate[keep][:, None],
+                    self.head[keep][:, None],
+                    self.length[keep],
+                    self.width[keep],
+                )
+                for k in range(len(keep)):
+                    axes = (COVER_SCALE[0] * major[k], COVER_SCALE[1] * minor[k])
+                    cv2.ellipse(
+                        fg,
+                        ((float(c[k, 0, 0]), float(c[k, 0, 1])), axes, float(angle[k, 0])),
+                        0,
+                        -1,
+                    )
+            _, lm, mn, _ = body_ellipses(
+                cam,
+                self.estimate[lost][:, None],
+                self.head[lost][:, None],
+                self.length[lost],
+                self.width[lost],
+            )
+            min_area = FREE_MIN_SHARE * np.pi / 4 * float(np.median(lm * mn))
+            _, _, stats, cent = cv2.connectedComponentsWithStats(fg)
+            big = stats[1:, cv2.CC_STAT_AREA] >= min_area
+            free.append(cent[1:][big])
         if not all(len(x) for x in free):
             return np.zeros((0, 3))
         pairs = associate(self.group, free, self.p["gate_mm"])
@@ -308,9 +335,8 @@ def track_labels(
     Parameters
     ----------
     group : CameraGroup
-    frames : iterable of tuple
-        Per frame ``(labels, blobs)``: lists over the views as :meth:`ParticleFilter3D.step`
-        takes them (``blobs`` may be None).
+    frames : iterable of list
+        Per frame, every view's label image (as :meth:`ParticleFilter3D.step` takes them).
     start, velocity, length, width, params, rng
         As :class:`ParticleFilter3D`.
     first_frame : int
@@ -324,8 +350,8 @@ def track_labels(
     """
     pf = ParticleFilter3D(group, start, velocity, length, width, params, rng)
     rows = []
-    for k, (labels, blobs) in enumerate(frames):
-        est = pf.step(labels, blobs)
+    for k, labels in enumerate(frames):
+        est = pf.step(labels)
         f = first_frame + k
         rows.extend((f, i, *est[i]) for i in range(len(est)))
     log.info("track3d: %d frames, %d re-starts", len(rows) // max(pf.n, 1), pf.restarts)

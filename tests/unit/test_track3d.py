@@ -90,22 +90,18 @@ def _scene(frames=60):
 
 
 def _render(group, world, heading):
-    """Per frame, every view's label image and blob centres, drawn from the fish bodies."""
+    """Per frame, every view's label image, drawn from the fish bodies."""
     out = []
     for f in range(len(world)):
-        labels, centres = [], []
+        labels = []
         for cam in group.cameras:
             c, major, minor, angle = body_ellipses(
                 cam, world[f][:, None], heading[f][:, None], [LENGTH] * 2, [WIDTH] * 2
             )
-            ell = [(*c[i, 0], major[i], minor[i], angle[i, 0]) for i in range(2)]
-            lab = _labels_with(ell)
-            labels.append(lab)
-            n_lab = lab.max()
-            centres.append(
-                np.array([np.argwhere(lab == k)[:, ::-1].mean(axis=0) for k in range(1, n_lab + 1)])
+            labels.append(
+                _labels_with([(*c[i, 0], major[i], minor[i], angle[i, 0]) for i in range(2)])
             )
-        out.append((labels, centres))
+        out.append(labels)
     return out
 
 
@@ -134,7 +130,7 @@ def test_the_other_view_keeps_the_identities_where_one_view_merges():
     )  # fmt: skip
     np.testing.assert_array_equal(out.to_numpy(), again.to_numpy())
     # with the front view blank the top view alone does not hold them
-    blind = [([lab[0], np.zeros_like(lab[1])], None) for lab, _ in frames]
+    blind = [[lab[0], np.zeros_like(lab[1])] for lab in frames]
     alone = track_labels(
         group, blind, world[0], vel, [LENGTH] * 2, [WIDTH] * 2, {"particles": 300},
         np.random.default_rng(0),
@@ -143,7 +139,7 @@ def test_the_other_view_keeps_the_identities_where_one_view_merges():
     assert np.linalg.norm(est - world, axis=-1).max() > 20.0
 
 
-def test_a_lost_fish_restarts_on_the_blobs_no_fish_explains():
+def test_a_lost_fish_restarts_on_the_foreground_no_fish_covers():
     group, world, heading = _scene(20)
     frames = _render(group, world, heading)
     start = world[0].copy()
@@ -155,7 +151,7 @@ def test_a_lost_fish_restarts_on_the_blobs_no_fish_explains():
     est = out.sort_values(["frame", "id"])[["x", "y", "z"]].to_numpy().reshape(-1, 2, 3)
     err = np.linalg.norm(est - world, axis=-1)
     assert err[0, 1] > 30.0
-    assert err[-5:, 1].max() < 3.0  # re-started on its own blobs
+    assert err[-5:, 1].max() < 3.0  # re-started on its own body
     assert err[:, 0].max() < 3.0  # the other fish kept
 
 
