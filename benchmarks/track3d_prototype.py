@@ -56,7 +56,9 @@ def main() -> None:
         "--lost-cover", type=float, default=0.2, help="a fish is lost below this in a view"
     )
     ap.add_argument("--lost-frames", type=int, default=3, help="... for this many frames")
-    ap.add_argument("--gate-mm", type=float, default=5.0, help="blob pairing ray distance")
+    ap.add_argument(
+        "--gate-mm", type=float, default=5.0, help="re-start: ray distance of free foreground"
+    )
     ap.add_argument(
         "--stitch-mm",
         type=float,

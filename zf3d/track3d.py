@@ -38,7 +38,7 @@ DEFAULTS = {
     "lost_cover": 0.2,  # a fish covering less than this share in a view is lost ...
     "lost_frames": 3,  # ... after this many frames in a row
     "duplicate_mm": 2.0,  # the lighter of two fish this close is lost
-    "gate_mm": 5.0,  # blob pairings for a re-start: ray distance
+    "gate_mm": 5.0,  # a re-start pairs free foreground across the views within this ray distance
 }
 _FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
 COVER_SCALE = (1.2, 2.0)  # re-start: kept fish erase their bodies' ellipses this much larger
@@ -235,7 +235,7 @@ class ParticleFilter3D:
         return self.estimate.copy()
 
     def _lost(self, w, shares, owns, labels) -> None:
-        """Count lost frames; re-start the fish lost long enough on a free blob pairing."""
+        """Count lost frames; re-start the fish lost long enough (:meth:`_free_points`)."""
         p, n = self.p, self.n
         share = np.stack([(w * s).sum(axis=1) for s in shares])  # (views, n)
         own = np.stack([(w * s).sum(axis=1) for s in owns])
