@@ -203,12 +203,10 @@ class ParticleFilter3D:
         self._first = False
         w = np.ones(self.pos.shape[:2])
         shares, owns = [], []
-        pred = self.pos.mean(axis=1)[:, None]
+        pred = self.pos.mean(axis=1)
         for cam, lab in zip(self.group.cameras, labels, strict=True):
             c, major, minor, angle = body_ellipses(cam, self.pos, self.hd, self.length, self.width)
-            pc, pmaj, pmin, pang = body_ellipses(
-                cam, pred, self.head[:, None], self.length, self.width
-            )
+            pc, pmaj, pmin, pang = self._fish_ellipses(cam, np.arange(n), pred)
             th = np.radians(pang[:, 0])
             others = []
             for i in range(n):
@@ -268,6 +266,12 @@ class ParticleFilter3D:
             self.restarts += 1
             log.debug("track3d: fish %d re-started at %s", i, np.round(pts[k], 1))
 
+    def _fish_ellipses(self, cam, idx: np.ndarray, at: np.ndarray):
+        """:func:`body_ellipses` of fish ``idx`` at positions ``at[idx]`` (n, 3), one each."""
+        return body_ellipses(
+            cam, at[idx][:, None], self.head[idx][:, None], self.length[idx], self.width[idx]
+        )
+
     def _free_points(self, keep, lost, labels) -> np.ndarray:
         """3D points where foreground that no kept fish covers pairs across the views.
 
@@ -283,13 +287,7 @@ class ParticleFilter3D:
         for cam, lab in zip(self.group.cameras, labels, strict=True):
             fg = (np.asarray(lab) > 0).astype(np.uint8)
             if keep.size:
-                c, major, minor, angle = body_ellipses(
-                    cam,
-                    self.estimate[keep][:, None],
-                    self.head[keep][:, None],
-                    self.length[keep],
-                    self.width[keep],
-                )
+                c, major, minor, angle = self._fish_ellipses(cam, keep, self.estimate)
                 for k in range(len(keep)):
                     axes = (COVER_SCALE[0] * major[k], COVER_SCALE[1] * minor[k])
                     cv2.ellipse(
@@ -298,13 +296,7 @@ class ParticleFilter3D:
                         0,
                         -1,
                     )
-            _, lm, mn, _ = body_ellipses(
-                cam,
-                self.estimate[lost][:, None],
-                self.head[lost][:, None],
-                self.length[lost],
-                self.width[lost],
-            )
+            _, lm, mn, _ = self._fish_ellipses(cam, lost, self.estimate)
             min_area = FREE_MIN_SHARE * np.pi / 4 * float(np.median(lm * mn))
             _, _, stats, cent = cv2.connectedComponentsWithStats(fg)
             big = stats[1:, cv2.CC_STAT_AREA] >= min_area
