@@ -153,6 +153,12 @@ class ParticleFilter3D:
             raise Zf3dError(
                 f"track3d: start positions must be finite, shape (n_fish, 3); got {start.shape}"
             )
+        velocity = np.asarray(velocity, float)
+        if velocity.shape != start.shape or not np.isfinite(velocity).all():
+            raise Zf3dError(
+                f"track3d: start velocities must be finite, shape {start.shape}; "
+                f"got {velocity.shape}"
+            )
         self.length = np.asarray(length, float)
         self.width = np.asarray(width, float)
         if not (np.isfinite(self.length).all() and (self.length > 0).all()):
@@ -162,7 +168,7 @@ class ParticleFilter3D:
         self.group, self.rng = group, rng
         self.n, P = len(start), int(self.p["particles"])
         self.pos = np.repeat(start[:, None], P, axis=1)
-        self.vel = np.repeat(np.asarray(velocity, float)[:, None], P, axis=1)
+        self.vel = np.repeat(velocity[:, None], P, axis=1)
         speed = np.linalg.norm(self.vel[:, 0], axis=1, keepdims=True)
         head = np.where(
             speed > START_MIN_SPEED_MM, self.vel[:, 0] / np.maximum(speed, 1e-12), [1.0, 0.0, 0.0]

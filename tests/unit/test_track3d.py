@@ -160,6 +160,8 @@ def test_bad_input_is_an_error():
     rng = np.random.default_rng(0)
     with pytest.raises(Zf3dError, match="shape"):
         ParticleFilter3D(group, world[0, :, :2], np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)
+    with pytest.raises(Zf3dError, match="velocities"):
+        ParticleFilter3D(group, world[0], np.zeros((3, 3)), [33, 33], [5, 5], {}, rng)
     with pytest.raises(Zf3dError, match="lengths"):
         ParticleFilter3D(group, world[0], np.zeros((2, 3)), [33, 0], [5, 5], {}, rng)
     pf = ParticleFilter3D(group, world[0], np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)
