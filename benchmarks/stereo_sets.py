@@ -7,7 +7,8 @@ seeds ``--seed5`` onwards) and ``--fish10`` of 10 fish (``--seed10`` onwards), e
 boards (the true cameras of ``gt/cameras.yaml`` stand in for a calibration). Every view is
 2D-tracked once (:func:`zf3d.track2d.track_source`, tracker seed ``--tracker-seed``) and
 kept in ``--cache``, so later runs only fuse. Then :func:`zf3d.fuse3d.fuse` runs with each
-``--params`` given (JSON, the ``fuse3d`` section; default: the defaults) and
+``--params`` given (JSON, the ``fuse3d`` section; default: the defaults; with
+``"method": "track3d"`` it also reads the videos) and
 :func:`zf3d.evaluate.evaluate` scores the 3D tracks at 10 mm. Prints a Markdown table: per
 parameter set, MOTA / IDF1 / ID switches per recording and the means per fish count.
 
@@ -61,11 +62,14 @@ def _fuse(job: tuple) -> tuple:
     from zf3d.evaluate import evaluate
     from zf3d.fuse3d import fuse
     from zf3d.io.calibration import read_calibration
+    from zf3d.io.video import FrameSource
 
     exp, fish, seed, params = job
     group = read_calibration(exp / "gt" / "cameras.yaml")
     tracks = {v: pd.read_csv(exp / f"tracks2d_seed{seed}" / f"{v}.csv") for v in VIEWS}
-    res = fuse(group, tracks, fish, FPS, params)
+    # method track3d reads the videos (detection with the track2d defaults)
+    sources = [FrameSource(exp / "videos" / f"{v}.mp4") for v in group.names]
+    res = fuse(group, tracks, fish, FPS, params, sources)
     m = evaluate(
         res[["frame", "id", "x", "y", "z"]], pd.read_csv(exp / "gt" / "tracks3d.csv"), 10.0
     )

@@ -87,6 +87,24 @@ properties:
     default: {}
     additionalProperties: false
     properties:
+      method: {enum: [link, track3d], default: link, description: "link: pair the views' 2D tracks, triangulate and link in 3D (zf3d.fuse3d). track3d: start from those linked tracks, then follow every fish with a 3D particle filter weighted by both views' foreground at once (zf3d.track3d; reads the videos, about 25 frames/s for 10 fish). Synthetic stereo, docs/benchmarks.md: fewer 3D identity switches on every set measured."}
+      track3d:
+        type: object
+        default: {}
+        additionalProperties: false
+        description: "method track3d: the 3D particle filter (zf3d.track3d.DEFAULTS)."
+        properties:
+          seed: {type: integer, default: 0, description: "Seed of the filter's numpy Generator."}
+          particles: {type: integer, minimum: 10, default: 500, description: "Particles per fish (1000: RMSE 2.0 -> 1.8 mm on the 10-fish recording, at 15 instead of 26 frames/s)."}
+          power: {type: number, exclusiveMinimum: 0, default: 8.0, description: "A particle's weight is its body's share on foreground (eq. 8) in each view, to this power."}
+          sigma_a_mm: {type: number, exclusiveMinimum: 0, default: 0.5, description: "White-noise acceleration, mm per frame^2."}
+          sigma_p_mm: {type: number, minimum: 0, default: 0.3, description: "Position noise, mm per frame."}
+          sigma_heading_rad: {type: number, minimum: 0, default: 0.15, description: "Body direction random walk, rad per frame."}
+          points: {type: integer, minimum: 8, default: 48, description: "Sample points per projected body ellipse."}
+          lost_cover: {type: number, minimum: 0, maximum: 1, default: 0.2, description: "A fish whose body covers less foreground than this share in a view (or only other fish's in every view) is lost ..."}
+          lost_frames: {type: integer, minimum: 1, default: 3, description: "... after this many frames in a row, and re-starts where foreground no other fish covers pairs across the views."}
+          duplicate_mm: {type: number, minimum: 0, default: 2.0, description: "Of two fish this close, the one with less foreground is lost, mm."}
+          gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "A re-start pairs free foreground across the views within this ray distance, mm."}
       gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "Largest ray-to-ray distance of a cross-view pair (3D hypotheses and new tracks), mm."}
       link_gate_px: {type: number, exclusiveMinimum: 0, default: 30.0, description: "Largest distance between a track's projected prediction and a candidate, px."}
       isolated_continuity: {type: number, minimum: 0, default: 5.0, description: "Cost reduction (chi-square units of the innovation) per view for the 3D hypothesis that continues a track's 2D identity where the candidate is alone in its blob now and at the track's last frame (2D swaps happen in merges). Demo, 3 tracker seeds: 3D IDF1 0.774 -> 0.828 on average; 3 to 20 gave the same."}

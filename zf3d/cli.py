@@ -206,6 +206,15 @@ def _arena(exp, view: str, src):
     return poly
 
 
+def _view_source(exp, view: str, src):
+    """``src`` masked to the view's arena of experiment.yaml, if it has one."""
+    arena = _arena(exp, view, src)
+    if arena is None:
+        return src
+    log.info("%s: tracking inside the arena of experiment.yaml only", view)
+    return src.masked(arena)
+
+
 def _read_any_calibration(path: Path):
     """A calibration in any format zf3d reads: calibration.yaml, anipose .toml, 3D-ZeF folder."""
     if path.is_dir():
@@ -282,11 +291,7 @@ def cmd_track2d(a) -> None:
         write_table(track2d.join_chunk_tables(tables, params), out)
         log.info("%s: %d chunks joined and stitched -> %s", a.view, len(tables), out)
         return
-    src = view_sources(exp)[a.view]
-    arena = _arena(exp, a.view, src)
-    if arena is not None:
-        src = src.masked(arena)
-        log.info("%s: tracking inside the arena of experiment.yaml only", a.view)
+    src = _view_source(exp, a.view, view_sources(exp)[a.view])
     t0 = time.perf_counter()
     if a.workers is not None:
         params["workers"] = a.workers
@@ -369,7 +374,7 @@ def cmd_fit_motion(a) -> None:
 
 
 def cmd_fuse3d(a) -> None:
-    from zf3d.fuse3d import fuse
+    from zf3d.fuse3d import fuse, with_defaults
     from zf3d.io.calibration import read_calibration
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import TRACKS2D_COLUMNS, atomic_path, read_table, write_table
@@ -382,7 +387,20 @@ def cmd_fuse3d(a) -> None:
     tdir = Path(a.tracks2d) if a.tracks2d else out / "tracks2d"
     tracks = {v: read_table(tdir / f"{v}.csv", TRACKS2D_COLUMNS) for v in exp.views}
     fps = _fps(exp, [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)])
-    res = fuse(group, tracks, exp.fish, fps, _params(a.params))
+    params = with_defaults(_params(a.params))
+    sources = None
+    if params["method"] == "track3d":
+        from zf3d.io.video import view_sources
+
+        no_video = [v for v in exp.views if exp.video(v) is None]
+        if no_video:
+            raise Zf3dError(
+                f"{exp.root / 'experiment.yaml'}: fuse3d.method track3d reads the videos, and "
+                f"view(s) {no_video} have none; use fuse3d.method: link"
+            )
+        srcs = view_sources(exp)
+        sources = [_view_source(exp, v, srcs[v]) for v in group.names]
+    res = fuse(group, tracks, exp.fish, fps, params, sources, _params(a.detect_params))
     write_table(res, out / "tracks3d.csv")
     meta = {
         "file": "tracks3d.csv",
@@ -403,16 +421,19 @@ def cmd_fuse3d(a) -> None:
         "columns": {
             "frame": "0-based frame index",
             "id": f"fish identity, 0..{exp.fish - 1}",
-            "n_views": "views of the raw measurement (0 = bridged by the motion prior)",
+            "n_views": "views of the raw measurement (0 = bridged by the motion prior; "
+            "method track3d: views where the fish's projected body lies on foreground)",
             "sigma_mm": "position standard deviation, sqrt(trace(cov) / 3)",
             "cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz": "covariance of the position: the "
             "smoother's marginal (the triangulation's with the smoother off); large along "
             "the ray where one view saw the fish",
-            "reproj_px": "mean reprojection error of the raw triangulated point",
+            "reproj_px": "mean reprojection error of the raw triangulated point (NaN with "
+            "method track3d, which triangulates nothing)",
         },
         "fps": fps,
         "fish": exp.fish,
         "views": exp.views,
+        "method": params["method"],
         **({"smoother": res.attrs["smoother"]} if "smoother" in res.attrs else {}),
         # relative to the meta file: results stay byte-identical wherever they are written
         "calibration": os.path.relpath(calib_path, out),
@@ -862,6 +883,10 @@ def build_parser() -> argparse.ArgumentParser:
         "fuse3d", cmd_fuse3d, "associate views, triangulate, link, smooth -> OUT/tracks3d.csv"
     )
     p.add_argument("--params", help="the fuse3d config section, as JSON or a YAML file")
+    p.add_argument(
+        "--detect-params",
+        help="the track2d config section (method track3d detects fish in the videos as it does)",
+    )
     p.add_argument("--calibration", help="calibration.yaml (default OUT/calibration.yaml)")
     p.add_argument("--tracks2d", help="folder of VIEW.csv 2D tracks (default OUT/tracks2d)")
 

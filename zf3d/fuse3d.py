@@ -49,6 +49,8 @@ from zf3d.kalman import CVKalman, fit_noise
 log = logging.getLogger(__name__)
 
 DEFAULTS = {
+    "method": "link",
+    "track3d": {},
     "gate_mm": 5.0,
     "link_gate_px": 30.0,
     "continuity_bonus_px": 0.0,
@@ -1128,8 +1130,13 @@ def fuse(
     n_fish: int,
     fps: float,
     params: dict | None = None,
+    sources: list | None = None,
+    params2d: dict | None = None,
 ) -> pd.DataFrame:
     """2D tracks of every view to smoothed 3D tracks.
+
+    With ``method: track3d`` the linked tracks only start :func:`zf3d.track3d.track`'s
+    3D particle filters, which then follow the fish through the videos.
 
     Parameters
     ----------
@@ -1143,6 +1150,10 @@ def fuse(
         Frame rate, 1/s.
     params : dict
         The ``fuse3d`` config section.
+    sources : list of zf3d.io.video.FrameSource, optional
+        ``method: track3d``: every camera's video, in the order of ``group``.
+    params2d : dict, optional
+        ``method: track3d``: the ``track2d`` config section (detection).
 
     Returns
     -------
@@ -1154,14 +1165,19 @@ def fuse(
         measurement, 0 = bridged by the motion prior), ``reproj_px`` (reprojection error
         of the raw measurement), ``id_<view>`` (the 2D id used in each view, -1 if none).
     """
-    from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
-
     p = with_defaults(params)
     if len(group) < 2:
         raise Zf3dError("fuse3d needs at least two calibrated views")
     missing = [v for v in group.names if v not in tracks]
     if missing:
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
+    if p["method"] not in ("link", "track3d"):
+        raise Zf3dError(f"fuse3d.method: {p['method']!r}; use link or track3d")
+    if p["method"] == "track3d" and (sources is None or len(sources) != len(group)):
+        raise Zf3dError(
+            "fuse3d.method track3d reads every view's video, and some have none; "
+            "use fuse3d.method: link"
+        )
     linked = link3d(group, tracks, n_fish, fps, p)
     linked, n_swaps = repair_pairings(group, linked, tracks, p)
     if n_swaps:
@@ -1169,12 +1185,61 @@ def fuse(
     if p["relink"]:
         cams = group if p["appearance"] else None
         linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams, fps)
+    res = smooth_tracks(linked, fps, p)
+    if p["method"] == "track3d":
+        from zf3d import track3d
+
+        linked = track3d.track(
+            group, sources, res, tracks, n_fish, fps, p["track3d"], params2d, p["link_gate_px"]
+        )
+        res = smooth_tracks(linked, fps, p)
+    log.info(
+        "fused %d views: %d measured 3D points, %d 3D rows for %d ids, median reprojection %.2f px",
+        len(group),
+        len(linked),
+        len(res),
+        res["id"].nunique(),
+        float(np.nanmedian(res["reproj_px"])) if res["reproj_px"].notna().any() else float("nan"),
+    )
+    return res
+
+
+def smooth_tracks(linked: pd.DataFrame, fps: float, params: dict | None = None) -> pd.DataFrame:
+    """Every 3D track smoothed with :func:`zf3d.smooth.smooth_track` (GTSAM).
+
+    One smoothing run per segment: a track lost for longer than ``max_gap_frames`` is not
+    bridged across its gap. With ``smoother.fit_noise``, the white-noise acceleration and a
+    measurement-covariance scale are fitted to the measurements first
+    (:func:`zf3d.kalman.fit_noise`).
+
+    Parameters
+    ----------
+    linked : DataFrame
+        Measured 3D points: ``frame, id, x, y, z`` (mm), ``cov_xx ... cov_zz`` (mm^2, NaN:
+        the isotropic ``measurement_sigma_mm``), ``shared`` (the point stood for several
+        fish), ``n_views``, ``reproj_px`` and ``id_<view>``; optionally ``restart`` (the
+        track jumps here: a new segment).
+    fps : float
+        1/s.
+    params : dict
+        The ``fuse3d`` config section.
+
+    Returns
+    -------
+    DataFrame
+        As :func:`fuse` returns; ``attrs["smoother"]`` holds the noise used.
+    """
+    from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
+
+    p = with_defaults(params)
     out = []
     sm = p["smoother"]
     # One smoothing run per segment: a track lost for longer than max_gap_frames is not
     # bridged across its gap.
     linked = linked.sort_values(["id", "frame"])
     new_seg = (linked["id"].diff() != 0) | (linked["frame"].diff() > p["max_gap_frames"] + 1)
+    if "restart" in linked:  # a track that re-started elsewhere jumps
+        new_seg |= linked["restart"].eq(True)
     segments = []
     for _, g in linked.groupby(new_seg.cumsum()):
         frames = np.arange(g["frame"].min(), g["frame"].max() + 1)
@@ -1249,14 +1314,6 @@ def fuse(
         )
         out.append(df)
     res = pd.concat(out, ignore_index=True).sort_values(["frame", "id"]).reset_index(drop=True)
-    log.info(
-        "fused %d views: %d measured 3D points, %d 3D rows for %d ids, median reprojection %.2f px",
-        len(group),
-        len(linked),
-        len(res),
-        res["id"].nunique(),
-        float(np.nanmedian(res["reproj_px"])) if res["reproj_px"].notna().any() else float("nan"),
-    )
     if sm["enabled"]:
         res.attrs["smoother"] = {"accel_sigma_mm_s2": accel, "measurement_scale": scale}
     return res

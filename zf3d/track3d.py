@@ -23,6 +23,7 @@ from scipy.optimize import linear_sum_assignment
 
 from zf3d.camera import CameraGroup, closest_point_to_rays
 from zf3d.errors import Zf3dError
+from zf3d.io.tables import COV_COLUMNS, covariance_columns
 from zf3d.kernels import ellipse_cover_counts, ellipse_labels
 from zf3d.track2d import systematic_resample, unit_disc_points
 
@@ -43,6 +44,7 @@ DEFAULTS = {
 _FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
 COVER_SCALE = (1.2, 2.0)  # re-start: kept fish erase their bodies' ellipses this much larger
 FREE_MIN_SHARE = 0.3  # ... and what is left counts from this share of a fish's area
+MIN_SIGMA_MM = 0.1  # floor of the reported position std, mm
 START_MIN_SPEED_MM = 0.3  # a fish slower than this (mm/frame) at the start: direction +x
 
 
@@ -136,9 +138,11 @@ class ParticleFilter3D:
     group : CameraGroup
         Calibrated cameras, view order of the label images.
     start : ndarray, shape (n, 3)
-        Positions at the first frame, mm.
+        Positions at the first frame, mm; a row of NaN for a fish not yet seen, which
+        starts (as a lost fish re-starts) where foreground no other fish covers pairs
+        across the views.
     velocity : ndarray, shape (n, 3)
-        Velocities there, mm per frame.
+        Velocities there, mm per frame (NaN rows where ``start`` is NaN).
     length, width : ndarray, shape (n,)
         Body sizes, mm (> 0).
     params : dict, optional
@@ -149,12 +153,14 @@ class ParticleFilter3D:
     def __init__(self, group: CameraGroup, start, velocity, length, width, params, rng):
         self.p = {**DEFAULTS, **(params or {})}
         start = np.asarray(start, float)
-        if start.ndim != 2 or start.shape[1] != 3 or not np.isfinite(start).all():
+        on = np.isfinite(start).all(axis=1) if start.ndim == 2 else None
+        if start.ndim != 2 or start.shape[1] != 3 or not (on | np.isnan(start).all(axis=1)).all():
             raise Zf3dError(
-                f"track3d: start positions must be finite, shape (n_fish, 3); got {start.shape}"
+                "track3d: start positions must be finite (or all NaN for a fish not yet "
+                f"seen), shape (n_fish, 3); got {start.shape}"
             )
         velocity = np.asarray(velocity, float)
-        if velocity.shape != start.shape or not np.isfinite(velocity).all():
+        if velocity.shape != start.shape or not np.isfinite(velocity[on]).all():
             raise Zf3dError(
                 f"track3d: start velocities must be finite, shape {start.shape}; "
                 f"got {velocity.shape}"
@@ -167,6 +173,10 @@ class ParticleFilter3D:
             raise Zf3dError(f"track3d: body widths must be > 0 mm; got {self.width}")
         self.group, self.rng = group, rng
         self.n, P = len(start), int(self.p["particles"])
+        # a fish not yet seen waits where every camera looks, lost (out of every count)
+        self.on = on
+        start = np.where(on[:, None], start, _look_at(group))
+        velocity = np.where(on[:, None], velocity, 0.0)
         self.pos = np.repeat(start[:, None], P, axis=1)
         self.vel = np.repeat(velocity[:, None], P, axis=1)
         speed = np.linalg.norm(self.vel[:, 0], axis=1, keepdims=True)
@@ -176,9 +186,13 @@ class ParticleFilter3D:
         self.head = head  # (n, 3): each fish's body direction
         self.hd = np.repeat(head[:, None], P, axis=1)  # (n, P, 3): each particle's
         self.estimate = start.copy()
+        self.cov = np.zeros((self.n, 3, 3))  # the particles' spread, mm^2
+        self.n_views = np.zeros(self.n, int)  # views where the fish covers its foreground
         self.unit = unit_disc_points(int(self.p["points"]))
-        self.low = np.zeros(self.n, int)  # frames in a row a fish has been lost
+        # frames in a row a fish has been lost
+        self.low = np.where(on, 0, int(self.p["lost_frames"]))
         self.restarts = 0
+        self.jumped = np.zeros(self.n, bool)  # (re-)started at the last step
         self._first = True
 
     def _predict(self) -> None:
@@ -199,7 +213,9 @@ class ParticleFilter3D:
         Returns
         -------
         ndarray, shape (n, 3)
-            The estimated positions, mm.
+            The estimated positions, mm (NaN for a fish not yet seen). The particles'
+            covariance is in ``cov`` (n, 3, 3), mm^2, and the number of views where the
+            fish's body is on foreground in ``n_views``.
         """
         p, n = self.p, self.n
         if len(labels) != len(self.group):
@@ -207,7 +223,7 @@ class ParticleFilter3D:
         if not self._first:
             self._predict()
         self._first = False
-        w = np.ones(self.pos.shape[:2])
+        lik = np.ones(self.pos.shape[:2])  # eq. (8) over the views, before the power
         shares, owns = [], []
         pred = self.pos.mean(axis=1)
         for cam, lab in zip(self.group.cameras, labels, strict=True):
@@ -216,18 +232,24 @@ class ParticleFilter3D:
             th = np.radians(pang[:, 0])
             others = []
             for i in range(n):
-                o = np.arange(n) != i
+                o = (np.arange(n) != i) & self.on
                 others.append(
                     (pc[o, 0], np.cos(th[o]), np.sin(th[o]), 0.5 * pmaj[o], 0.5 * pmin[o])
                 )
             share, own = coverage(
                 np.ascontiguousarray(lab, dtype=np.int32), c, major, minor, angle, self.unit, others
             )
-            w *= (share + _FLOOR) ** p["power"]
+            lik *= share + _FLOOR
             shares.append(share)
             owns.append(own)
+        w = lik ** p["power"]
         w /= w.sum(axis=1, keepdims=True)
         self.estimate = (w[..., None] * self.pos).sum(axis=1)
+        # The spread under eq. (8) itself: with the power on the weights a few particles
+        # can carry them all, and their spread says nothing of the error.
+        wl = lik / lik.sum(axis=1, keepdims=True)
+        d = self.pos - (wl[..., None] * self.pos).sum(axis=1)[:, None]
+        self.cov = np.einsum("np,npi,npj->nij", wl, d, d) + MIN_SIGMA_MM**2 * np.eye(3)
         # the heavier particles' body axis, its sign aligned with the fish's
         sgn = np.sign(np.einsum("npk,nk->np", self.hd, self.head))
         hm = (w[..., None] * self.hd * np.where(sgn == 0, 1.0, sgn)[..., None]).sum(axis=1)
@@ -236,29 +258,35 @@ class ParticleFilter3D:
         idx = systematic_resample(w, self.rng)
         for name in ("pos", "vel", "hd"):
             setattr(self, name, np.take_along_axis(getattr(self, name), idx[..., None], axis=1))
-        return self.estimate.copy()
+        return np.where(self.on[:, None], self.estimate, np.nan)
 
     def _lost(self, w, shares, owns, labels) -> None:
         """Count lost frames; re-start the fish lost long enough (:meth:`_free_points`)."""
-        p, n = self.p, self.n
+        p = self.p
         share = np.stack([(w * s).sum(axis=1) for s in shares])  # (views, n)
         own = np.stack([(w * s).sum(axis=1) for s in owns])
+        self.n_views = np.where(self.on, (share >= p["lost_cover"]).sum(axis=0), 0)
         # no foreground in a view, or only other fish's in every view (a ghost)
         lost = (share.min(axis=0) < p["lost_cover"]) | (own.max(axis=0) < p["lost_cover"])
+        lost |= ~self.on
         d = np.linalg.norm(self.estimate[:, None] - self.estimate[None], axis=-1)
+        d[~self.on] = d[:, ~self.on] = np.inf
         np.fill_diagonal(d, np.inf)
         strength = share.min(axis=0)
         for i, j in zip(*np.nonzero(d < p["duplicate_mm"]), strict=True):
             if i < j:
                 lost[i if strength[i] < strength[j] else j] = True
         self.low = np.where(lost, self.low + 1, 0)
+        self.jumped[:] = False
         out = np.flatnonzero(self.low >= p["lost_frames"])
         if not out.size:
             return
-        pts = self._free_points(np.setdiff1d(np.arange(n), out), out, labels)
+        pts = self._free_points(np.setdiff1d(np.flatnonzero(self.on), out), out, labels)
         if not len(pts):
             return
         cost = np.linalg.norm(self.estimate[out][:, None] - pts[None], axis=-1)
+        # fish not yet seen take the points the lost ones leave
+        cost[~self.on[out]] = 1e6
         r, c = linear_sum_assignment(cost)
         P = self.pos.shape[1]
         for i, k in zip(out[r], c, strict=True):
@@ -268,8 +296,11 @@ class ParticleFilter3D:
             self.hd[i] = u / np.linalg.norm(u, axis=1, keepdims=True)
             w[i] = 1.0 / P
             self.estimate[i] = pts[k]
+            self.cov[i] = np.eye(3)
             self.low[i] = 0
-            self.restarts += 1
+            self.restarts += int(self.on[i])
+            self.on[i] = self.jumped[i] = True
+            self.n_views[i] = len(self.group)  # free foreground paired in every view
             log.debug("track3d: fish %d re-started at %s", i, np.round(pts[k], 1))
 
     def _fish_ellipses(self, cam, idx: np.ndarray, at: np.ndarray):
@@ -317,6 +348,15 @@ class ParticleFilter3D:
         return closest_point_to_rays(np.stack([r[0] for r in rays]), np.stack([r[1] for r in rays]))
 
 
+def _look_at(group: CameraGroup) -> np.ndarray:
+    """The point nearest to every camera's central ray, mm, shape (3,)."""
+    centres = [
+        np.array([[(c.image_size[0] - 1) / 2, (c.image_size[1] - 1) / 2]]) for c in group.cameras
+    ]
+    rays = [c.rays(x) for c, x in zip(group.cameras, centres, strict=True)]
+    return closest_point_to_rays(np.stack([r[0] for r in rays]), np.stack([r[1] for r in rays]))[0]
+
+
 def track_labels(
     group: CameraGroup,
     frames,
@@ -343,14 +383,261 @@ def track_labels(
     Returns
     -------
     DataFrame
-        ``frame, id, x, y, z`` (mm), one row per fish and frame; ``id`` is the row of
-        ``start``.
+        ``frame, id, x, y, z`` (mm), ``cov_xx ... cov_zz`` (the particles' covariance,
+        mm^2), ``n_views`` (views where the body is on foreground), ``restart`` (the fish
+        starts here, or re-starts elsewhere: the track jumps); one row per fish and frame
+        from the frame it is first seen; ``id`` is the row of ``start``.
     """
     pf = ParticleFilter3D(group, start, velocity, length, width, params, rng)
-    rows = []
+    frame, ids, pos, cov, views, jumped = [], [], [], [], [], []
+    seen_before = np.zeros(len(start), bool)
     for k, labels in enumerate(frames):
         est = pf.step(labels)
-        f = first_frame + k
-        rows.extend((f, i, *est[i]) for i in range(len(est)))
-    log.info("track3d: %d frames, %d re-starts", len(rows) // max(pf.n, 1), pf.restarts)
-    return pd.DataFrame(rows, columns=["frame", "id", "x", "y", "z"])
+        seen = np.flatnonzero(np.isfinite(est).all(axis=1))
+        frame.append(np.full(seen.size, first_frame + k))
+        ids.append(seen)
+        pos.append(est[seen])
+        cov.append(pf.cov[seen])
+        views.append(pf.n_views[seen])
+        jumped.append(pf.jumped[seen] | ~seen_before[seen])
+        seen_before[seen] = True
+    log.info("track3d: %d frames, %d re-starts", len(frame), pf.restarts)
+    if not frame:
+        return pd.DataFrame(
+            columns=["frame", "id", "x", "y", "z", *COV_COLUMNS, "n_views", "restart"]
+        )
+    pos = np.concatenate(pos)
+    return pd.DataFrame(
+        {
+            "frame": np.concatenate(frame),
+            "id": np.concatenate(ids),
+            "x": pos[:, 0],
+            "y": pos[:, 1],
+            "z": pos[:, 2],
+            **covariance_columns(np.concatenate(cov)),
+            "n_views": np.concatenate(views),
+            "restart": np.concatenate(jumped),
+        }
+    )
+
+
+def label_stream(sources: list, params2d: dict | None, n_fish: int):
+    """Every view's label image per frame, detected as :mod:`zf3d.track2d` detects.
+
+    Parameters
+    ----------
+    sources : list of zf3d.io.video.FrameSource
+        One per view (the camera order), the same frames (``view_sources``).
+    params2d : dict
+        The ``track2d`` config section (background, polarity, threshold, min area).
+    n_fish : int
+
+    Yields
+    ------
+    list of ndarray, each (h, w), int32
+        Frame by frame, one label image per view.
+    """
+    from zf3d.detect import detect_frame
+    from zf3d.track2d import MAX_FOREGROUND, params_with_defaults, sample_model
+
+    p2 = params_with_defaults(params2d)
+    models = []
+    for src in sources:
+        pv, bg, _ = sample_model(src.sample(int(p2["background_frames"])), p2, n_fish)
+        models.append((pv, np.clip(np.rint(bg), 0, 255).astype(np.uint8)))
+    for frames in zip(*sources, strict=False):
+        labels = []
+        for frame, (pv, bg) in zip(frames, models, strict=True):
+            _, lab, _, _ = detect_frame(
+                frame, bg, pv["polarity"], pv["threshold"], pv["min_area_px"], MAX_FOREGROUND
+            )
+            labels.append(lab)
+        yield labels
+
+
+def start_from(fused: pd.DataFrame, n_fish: int, fps: float, frame: int = 0):
+    """The start of :class:`ParticleFilter3D` from 3D tracks at one frame.
+
+    Parameters
+    ----------
+    fused : DataFrame
+        ``frame, id, x, y, z`` (mm), ``vx, vy, vz`` (mm/s), ids ``0 .. n_fish - 1``.
+    n_fish : int
+    fps : float
+        1/s.
+    frame : int
+
+    Returns
+    -------
+    start, velocity : ndarray, shape (n_fish, 3)
+        mm and mm per frame; NaN rows for the ids without a row at ``frame``.
+    """
+    start = np.full((n_fish, 3), np.nan)
+    velocity = np.full((n_fish, 3), np.nan)
+    at = fused[(fused["frame"] == frame) & fused["id"].between(0, n_fish - 1)]
+    ids = at["id"].to_numpy(int)
+    start[ids] = at[["x", "y", "z"]].to_numpy(float)
+    velocity[ids] = at[["vx", "vy", "vz"]].to_numpy(float) / fps
+    return start, velocity
+
+
+def body_sizes(
+    group: CameraGroup, fused: pd.DataFrame, tracks2d: dict, n_fish: int, fps: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each fish's body length and width, mm, from the views where it swam alone.
+
+    The length is the median over the fish's rows of :func:`zf3d.fuse3d.body_lengths`
+    (the view where lengths are steadiest); the width is the length times the median
+    minor / major ratio of that view's ellipses of fish alone in their blobs. A fish with
+    no length takes the median of the others'.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    fused : DataFrame
+        3D tracks with ``id_<view>`` (:func:`zf3d.fuse3d.fuse`).
+    tracks2d : dict of str to DataFrame
+        2D tracks per view, with ``major, minor, n_in_blob``.
+    n_fish : int
+    fps : float
+
+    Returns
+    -------
+    length, width : ndarray, shape (n_fish,)
+        mm.
+
+    Raises
+    ------
+    Zf3dError
+        No view saw any fish alone often enough to measure it.
+    """
+    from zf3d.fuse3d import body_lengths
+
+    lengths, view = body_lengths(group, fused, tracks2d, fps)
+    if view is None:
+        raise Zf3dError(
+            "track3d: no view saw the fish alone and swimming often enough to measure their "
+            "length; use fuse3d.method: link for this recording"
+        )
+    per_id = pd.Series(lengths).groupby(fused["id"].to_numpy()).median()
+    length = per_id.reindex(range(n_fish)).to_numpy(float)
+    length = np.where(np.isfinite(length), length, np.nanmedian(length))
+    t = tracks2d[view]
+    alone = t[(t["n_in_blob"] == 1) & (t["major"] > 0)]
+    ratio = float(np.median(alone["minor"] / alone["major"]))
+    return length, length * ratio
+
+
+def view_ids(
+    group: CameraGroup, tracks3d: pd.DataFrame, tracks2d: dict, gate_px: float
+) -> pd.DataFrame:
+    """``tracks3d`` with ``id_<view>``: the 2D track each 3D position projects onto.
+
+    Per view and frame, the 3D positions' projections and the 2D rows are matched by
+    linear assignment on their distance (px), gated at ``gate_px``; -1 where none.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    tracks3d : DataFrame
+        ``frame, id, x, y, z`` (mm).
+    tracks2d : dict of str to DataFrame
+        ``frame, id, x, y`` (px) per view.
+    gate_px : float
+
+    Returns
+    -------
+    DataFrame
+        ``tracks3d`` with one ``id_<view>`` column per view of ``group``.
+    """
+    out = tracks3d.copy()
+    X = out[["x", "y", "z"]].to_numpy(float)
+    frames = out["frame"].to_numpy()
+    for cam in group.cameras:
+        uv = cam.project(X)
+        ids = np.full(len(out), -1, np.int64)
+        t = tracks2d[cam.name]
+        by_frame = {f: g for f, g in t[t["id"] >= 0].groupby("frame")}
+        for f, rows in pd.Series(np.arange(len(out))).groupby(frames):
+            g = by_frame.get(f)
+            if g is None:
+                continue
+            rows = rows.to_numpy()
+            d = np.linalg.norm(uv[rows][:, None] - g[["x", "y"]].to_numpy(float)[None], axis=-1)
+            d = np.where(np.isfinite(d), d, _BIG)
+            r, c = linear_sum_assignment(d)
+            ok = d[r, c] <= gate_px
+            ids[rows[r[ok]]] = g["id"].to_numpy()[c[ok]]
+        out[f"id_{cam.name}"] = ids
+    return out
+
+
+_BIG = 1e9
+
+
+def track(
+    group: CameraGroup,
+    sources: list,
+    fused: pd.DataFrame,
+    tracks2d: dict,
+    n_fish: int,
+    fps: float,
+    params: dict | None,
+    params2d: dict | None,
+    link_gate_px: float,
+) -> pd.DataFrame:
+    """The ``fuse3d.method: track3d`` stage: 3D particle filters over the videos.
+
+    The fish start from the linked 3D tracks (:func:`zf3d.fuse3d.fuse`) at frame 0, with
+    their body sizes (:func:`body_sizes`); a fish those tracks miss at frame 0 starts
+    where foreground nobody covers pairs across the views. From there only the videos
+    count.
+
+    Parameters
+    ----------
+    group : CameraGroup
+    sources : list of zf3d.io.video.FrameSource
+        One per camera of ``group``, in its order, the same frames.
+    fused : DataFrame
+        :func:`zf3d.fuse3d.fuse`'s tracks of the same recording.
+    tracks2d : dict of str to DataFrame
+        The 2D tracks per view (sizes; ``id_<view>`` of the result).
+    n_fish : int
+    fps : float
+        1/s.
+    params : dict
+        The ``fuse3d.track3d`` config section (:data:`DEFAULTS` and ``seed``).
+    params2d : dict
+        The ``track2d`` config section (detection).
+    link_gate_px : float
+        Largest distance between a projected 3D position and the 2D row it is said to be,
+        px.
+
+    Returns
+    -------
+    DataFrame
+        :func:`track_labels`'s table with ``id_<view>``, ``shared`` (False) and
+        ``reproj_px`` (NaN), the rows :func:`zf3d.fuse3d.smooth_tracks` takes.
+    """
+    from tqdm import tqdm
+
+    p = {**DEFAULTS, "seed": 0, **(params or {})}
+    unknown = set(p) - set(DEFAULTS) - {"seed"}
+    if unknown:
+        raise Zf3dError(f"fuse3d.track3d: unknown parameter(s) {sorted(unknown)}")
+    start, velocity = start_from(fused, n_fish, fps)
+    length, width = body_sizes(group, fused, tracks2d, n_fish, fps)
+    log.info(
+        "track3d: %d of %d fish start from the linked tracks; lengths %s mm",
+        int(np.isfinite(start).all(axis=1).sum()),
+        n_fish,
+        np.round(length, 1).tolist(),
+    )
+    n_frames = min(len(s) for s in sources)
+    frames = tqdm(
+        label_stream(sources, params2d, n_fish), total=n_frames, desc="track3d", unit="frame"
+    )
+    rng = np.random.default_rng(int(p.pop("seed")))
+    res = track_labels(group, frames, start, velocity, length, width, p, rng)
+    res = view_ids(group, res, tracks2d, link_gate_px)
+    return res.assign(shared=False, reproj_px=np.nan)

@@ -210,6 +210,26 @@ def video_input(tgt: Target, view: str) -> list[str]:
     return [str(p) for p in (src, det) if p is not None]
 
 
+def fuse3d_videos(tgt: Target, config: dict) -> list[str]:
+    """The videos ``fuse3d`` reads: every view's with ``fuse3d.method: track3d``, else none."""
+    if config["fuse3d"]["method"] != "track3d":
+        return []
+    return [str(p) for p in (tgt.exp.video(v) for v in tgt.exp.views) if p is not None]
+
+
+DETECT_KEYS = ("background_frames", "polarity", "threshold", "min_area_px")
+
+
+def fuse3d_detect_arg(config: dict) -> str:
+    """``--detect-params`` of ``fuse3d``: the ``track2d`` detection settings, which
+    ``method: track3d`` detects with; empty otherwise, so that only what a method reads
+    reruns it when changed."""
+    if config["fuse3d"]["method"] != "track3d":
+        return ""
+    detect = {k: config["track2d"][k] for k in DETECT_KEYS if k in config["track2d"]}
+    return "--detect-params " + shlex.quote(json_arg(detect))
+
+
 def calib_inputs(tgt: Target) -> list[str]:
     given = tgt.exp.root / "calibration.yaml"
     if given.is_file():

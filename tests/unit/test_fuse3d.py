@@ -4,6 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from zf3d.errors import Zf3dError
 from zf3d.evaluate import evaluate
 from zf3d.fuse3d import associate, fuse, link3d
 from zf3d.io.tables import covariance_columns, covariance_matrices
@@ -64,6 +65,12 @@ def test_link3d_keeps_n_identities_and_fuse_scores_well(stereo_group):
     assert m["mota"] > 0.99 and m["idf1"] > 0.99 and m["num_switches"] == 0
     assert {"vx", "sigma_mm", "n_views", "reproj_px", "id_top", "id_front"} <= set(res.columns)
     assert m["motp"] < 0.5  # mm
+
+
+def test_method_track3d_without_the_videos_is_an_error(stereo_group):
+    _, tracks = _scene(stereo_group, n_frames=30)
+    with pytest.raises(Zf3dError, match="video"):
+        fuse(stereo_group, tracks, n_fish=4, fps=30.0, params={"method": "track3d"})
 
 
 def test_link3d_never_exceeds_n_fish(stereo_group):

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 from zf3d.camera import Camera, CameraGroup
 from zf3d.errors import Zf3dError
 from zf3d.synth import TANK_MM, scene_cameras
 from zf3d.track2d import unit_disc_points
-from zf3d.track3d import ParticleFilter3D, body_ellipses, coverage, track_labels
+from zf3d.track3d import ParticleFilter3D, body_ellipses, coverage, track_labels, view_ids
 
 LENGTH, WIDTH = 33.0, 5.0  # mm
 
@@ -155,6 +156,48 @@ def test_a_lost_fish_restarts_on_the_foreground_no_fish_covers():
     assert err[:, 0].max() < 3.0  # the other fish kept
 
 
+def test_a_fish_not_seen_at_the_start_starts_on_free_foreground():
+    group, world, heading = _scene(20)
+    frames = _render(group, world, heading)
+    start = world[0].copy()
+    start[1] = np.nan  # the linked tracks had no fish 1 at frame 0
+    vel = np.where(np.isnan(start), np.nan, 0.0)
+    out = track_labels(
+        group, frames, start, vel, [LENGTH] * 2, [WIDTH] * 2, {"particles": 200},
+        np.random.default_rng(2),
+    )  # fmt: skip
+    one = out[out["id"] == 1].sort_values("frame")
+    assert one["frame"].iloc[0] == 0  # started at once: its foreground is nobody's
+    err = np.linalg.norm(one[["x", "y", "z"]].to_numpy() - world[one["frame"], 1], axis=1)
+    assert err.max() < 3.0
+    # the first row of every fish is a (re-)start: the smoother cuts its track there
+    first = out.groupby("id")["frame"].transform("min") == out["frame"]
+    np.testing.assert_array_equal(out["restart"].to_numpy(), first.to_numpy())
+    # the spread: a positive-definite covariance per row, of the order of the error
+    cov = out[["cov_xx", "cov_yy", "cov_zz"]].to_numpy()
+    assert (cov > 0).all() and np.sqrt(np.median(cov)) < 3.0
+    assert (out["n_views"] == 2).all()
+
+
+def test_view_ids_match_the_2d_tracks_the_3d_fish_project_onto():
+    group, world, _ = _scene(3)
+    t3 = pd.DataFrame(
+        [(f, i, *world[f, i]) for f in range(3) for i in range(2)],
+        columns=["frame", "id", "x", "y", "z"],
+    )
+    tracks2d = {}
+    for cam in group.cameras:
+        uv = cam.project(world.reshape(-1, 3)).reshape(3, 2, 2)
+        rows = [(f, 7 - i, *uv[f, i]) for f in range(3) for i in range(2)]  # 2D ids 7, 6
+        rows.append((2, 9, 0.0, 0.0))  # a 2D track far from every 3D fish
+        tracks2d[cam.name] = pd.DataFrame(rows, columns=["frame", "id", "x", "y"])
+    tracks2d[group.names[1]] = tracks2d[group.names[1]].query("frame != 1")  # none there
+    out = view_ids(group, t3, tracks2d, gate_px=10.0)
+    np.testing.assert_array_equal(out[f"id_{group.names[0]}"], 7 - out["id"])
+    front = out[f"id_{group.names[1]}"].to_numpy()
+    np.testing.assert_array_equal(front, np.where(out["frame"] == 1, -1, 7 - out["id"]))
+
+
 def test_bad_input_is_an_error():
     group, world, heading = _scene(2)
     rng = np.random.default_rng(0)
@@ -162,6 +205,10 @@ def test_bad_input_is_an_error():
         ParticleFilter3D(group, world[0, :, :2], np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)
     with pytest.raises(Zf3dError, match="velocities"):
         ParticleFilter3D(group, world[0], np.zeros((3, 3)), [33, 33], [5, 5], {}, rng)
+    half = world[0].copy()
+    half[1, 0] = np.nan  # a start row is all NaN (not seen) or finite
+    with pytest.raises(Zf3dError, match="NaN"):
+        ParticleFilter3D(group, half, np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)
     with pytest.raises(Zf3dError, match="lengths"):
         ParticleFilter3D(group, world[0], np.zeros((2, 3)), [33, 0], [5, 5], {}, rng)
     pf = ParticleFilter3D(group, world[0], np.zeros((2, 3)), [33, 33], [5, 5], {}, rng)

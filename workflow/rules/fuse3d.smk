@@ -2,18 +2,22 @@ rule fuse3d:
     input:
         calibration="{out}/calibration.yaml",
         tracks=lambda w: [f"{w.out}/tracks2d/{v}.csv" for v in TARGETS[w.out].exp.views],
+        # fuse3d.method track3d: the videos too
+        videos=lambda w: wf.fuse3d_videos(TARGETS[w.out], config),
     output:
         "{out}/tracks3d.csv",
         "{out}/tracks3d.meta.yaml",
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
         cfg=wf.json_arg(config["fuse3d"]),
+        detect=wf.fuse3d_detect_arg(config),
     log:
         "{out}/logs/fuse3d.log",
     conda:
         "../envs/zf3d.yaml"
     shell:
-        "zf3d fuse3d {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} --log {log:q}"
+        "zf3d fuse3d {params.exp:q} --out {wildcards.out:q} --params {params.cfg:q} "
+        "{params.detect} --log {log:q}"
 
 
 rule planar:
