@@ -15,6 +15,7 @@ track3d_prototype.py`` drives it from videos and measures it against :mod:`zf3d.
 from __future__ import annotations
 
 import logging
+import time
 
 import cv2
 import numpy as np
@@ -25,6 +26,7 @@ from zf3d.camera import CameraGroup, closest_point_to_rays
 from zf3d.errors import Zf3dError
 from zf3d.io.tables import COV_COLUMNS, covariance_columns
 from zf3d.kernels import ellipse_cover_counts, ellipse_labels
+from zf3d.threads import prefetch
 from zf3d.track2d import systematic_resample, unit_disc_points
 
 log = logging.getLogger(__name__)
@@ -44,6 +46,7 @@ DEFAULTS = {
 _FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
 COVER_SCALE = (1.2, 2.0)  # re-start: kept fish erase their bodies' ellipses this much larger
 FREE_MIN_SHARE = 0.3  # ... and what is left counts from this share of a fish's area
+PREFETCH_FRAMES = 8  # label images detected ahead of the filter
 MIN_SIGMA_MM = 0.1  # floor of the reported position std, mm
 START_MIN_SPEED_MM = 0.3  # a fish slower than this (mm/frame) at the start: direction +x
 
@@ -634,10 +637,13 @@ def track(
         np.round(length, 1).tolist(),
     )
     n_frames = min(len(s) for s in sources)
-    frames = tqdm(
-        label_stream(sources, params2d, n_fish), total=n_frames, desc="track3d", unit="frame"
-    )
+    # decoding and detection run ahead in a thread (OpenCV releases the GIL)
+    labels = prefetch(label_stream(sources, params2d, n_fish), PREFETCH_FRAMES)
+    frames = tqdm(labels, total=n_frames, desc="track3d", unit="frame")
     rng = np.random.default_rng(int(p.pop("seed")))
+    t0 = time.perf_counter()
     res = track_labels(group, frames, start, velocity, length, width, p, rng)
+    n = res["frame"].nunique()
+    log.info("track3d: %d frames at %.1f frames/s", n, n / max(time.perf_counter() - t0, 1e-9))
     res = view_ids(group, res, tracks2d, link_gate_px)
     return res.assign(shared=False, reproj_px=np.nan)
