@@ -10,7 +10,7 @@ kept in ``--cache``, so later runs only fuse. Then :func:`zf3d.fuse3d.fuse` runs
 ``--params`` given (JSON, the ``fuse3d`` section; default: the defaults; with
 ``"method": "track3d"`` it also reads the videos) and
 :func:`zf3d.evaluate.evaluate` scores the 3D tracks at 10 mm. Prints a Markdown table: per
-parameter set, MOTA / IDF1 / ID switches per recording and the means per fish count.
+parameter set, MOTA / IDF1 / ID switches / RMSE per recording and the means per fish count.
 
 Usage::
 
@@ -73,7 +73,7 @@ def _fuse(job: tuple) -> tuple:
     m = evaluate(
         res[["frame", "id", "x", "y", "z"]], pd.read_csv(exp / "gt" / "tracks3d.csv"), 10.0
     )
-    return m["mota"], m["idf1"], m["num_switches"]
+    return m["mota"], m["idf1"], m["num_switches"], m["rmse"]
 
 
 def main() -> None:
@@ -129,7 +129,7 @@ def main() -> None:
         f"3D on synthetic stereo sets, {time.strftime('%Y-%m-%d')}, `python "
         f"benchmarks/stereo_sets.py --fish5 {a.fish5} --fish10 {a.fish10} --seed5 {a.seed5} "
         f"--seed10 {a.seed10} --frames {a.frames} --tracker-seed {a.tracker_seed}`; "
-        "MOTA / IDF1 / ID switches at 10 mm",
+        "MOTA / IDF1 / ID switches at 10 mm / RMSE of the matches (mm)",
         "",
         "| fuse3d | "
         + " | ".join(f"{n} fish, seed {s}" for n, s in sets)
@@ -137,11 +137,11 @@ def main() -> None:
         "|---" * (len(sets) + 3) + "|",
     ]
     for p, res in zip(params, results, strict=True):
-        cells = [f"{m:.3f} / {i:.3f} / {sw}" for m, i, sw in res]
+        cells = [f"{m:.3f} / {i:.3f} / {sw} / {e:.2f}" for m, i, sw, e in res]
         for n in (5, 10):
             r = [x for x, (fish, _) in zip(res, sets, strict=True) if fish == n]
-            mota, idf1, sw = (sum(col) / len(r) for col in zip(*r, strict=True)) if r else (0, 0, 0)
-            cells.append(f"{mota:.3f} / {idf1:.3f} / {sw:.1f}" if r else "-")
+            mean = [sum(col) / len(r) for col in zip(*r, strict=True)] if r else None
+            cells.append("{:.3f} / {:.3f} / {:.1f} / {:.2f}".format(*mean) if r else "-")
         lines.append(f"| `{json.dumps(p)}` | " + " | ".join(cells) + " |")
     print("\n".join(lines))
 
