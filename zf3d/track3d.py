@@ -8,8 +8,10 @@ the views of that share. A fish merged with others in one view is told apart by 
 other view, with no 2D tracking and no cross-view pairing step.
 
 Pure numpy core (plus the compiled ellipse kernels of :mod:`zf3d.kernels`): label images
-in, a 3D track table out. Not yet a stage of the workflow; ``benchmarks/
-track3d_prototype.py`` drives it from videos and measures it against :mod:`zf3d.fuse3d`.
+in, a 3D track table out (:func:`track_labels`). :func:`track` is the workflow's
+``fuse3d.method: track3d`` stage: it starts the fish from :func:`zf3d.fuse3d.fuse`'s linked
+tracks and follows them through the videos (``benchmarks/stereo_sets.py`` measures it
+against the ``link`` method).
 """
 
 from __future__ import annotations
