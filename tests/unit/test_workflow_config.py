@@ -89,3 +89,33 @@ def test_chunk_jobs_exclude_the_motion_fit(tmp_path):
     # detections only: no video to cut into chunks, one job per view
     tgt = targets({**cfg, "track2d": {**t2d, "fit_motion": False}})["res/a"]
     assert tgt.chunk_frames == 100 and tgt.track2d_chunks("top") == []
+
+
+def test_track3d_schema_defaults_are_the_modules():
+    from zf3d import track3d
+
+    schema = yaml.safe_load((REPO / "config" / "schema.yaml").read_text())
+    props = schema["properties"]["fuse3d"]["properties"]
+    given = {k: v["default"] for k, v in props["track3d"]["properties"].items()}
+    assert given == {**track3d.DEFAULTS, "seed": 0}
+    assert props["method"]["default"] == "link"
+
+
+def test_fuse3d_reads_videos_and_detection_settings_only_with_track3d(tmp_path):
+    from zf3d.workflow import fuse3d_detect_arg, fuse3d_videos
+
+    exp = _exp(tmp_path / "e")
+    tgt = targets({"experiments": [str(exp)], "results": str(tmp_path / "r")})
+    tgt = next(iter(tgt.values()))
+    cfg = {"fuse3d": {"method": "link"}, "track2d": {"threshold": 25, "workers": 4}}
+    assert fuse3d_videos(tgt, cfg) == [] and fuse3d_detect_arg(cfg) == ""
+    cfg["fuse3d"]["method"] = "track3d"
+    arg = fuse3d_detect_arg(cfg)
+    # only the detection settings: a changed worker count does not rerun the 3D stage
+    assert arg.startswith("--detect-params ") and "threshold" in arg and "workers" not in arg
+    assert fuse3d_videos(tgt, cfg) == []  # detections only: nothing to read (fuse3d errs)
+    (exp / "videos").mkdir()
+    for v in ("top", "front"):
+        (exp / "videos" / f"{v}.mp4").write_bytes(b"")
+    tgt = next(iter(targets({"experiments": [str(exp)], "results": str(tmp_path / "r")}).values()))
+    assert [Path(p).name for p in fuse3d_videos(tgt, cfg)] == ["top.mp4", "front.mp4"]
