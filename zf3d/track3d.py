@@ -38,6 +38,8 @@ DEFAULTS = {
     "power": 8.0,  # weight = (share on foreground) ** power, per view
     "sigma_a_mm": 0.5,  # white-noise acceleration, mm/frame^2
     "sigma_p_mm": 0.3,  # position noise, mm per frame
+    "burst_share": 0.0,  # share of particles that kick forward along the body each frame ...
+    "burst_mm": 1.5,  # ... by |N(0, this)| mm/frame^2
     "sigma_heading_rad": 0.15,  # body direction random walk, rad per frame
     "points": 48,  # sample points per ellipse
     "lost_cover": 0.2,  # a fish covering less than this share in a view is lost ...
@@ -202,7 +204,14 @@ class ParticleFilter3D:
 
     def _predict(self) -> None:
         p, rng = self.p, self.rng
-        self.vel = self.vel + rng.normal(0.0, p["sigma_a_mm"], self.vel.shape)
+        acc = rng.normal(0.0, p["sigma_a_mm"], self.vel.shape)
+        if p["burst_share"] > 0:
+            # burst-and-coast: some particles kick forward along the body this frame
+            burst = rng.random(self.vel.shape[:2]) < p["burst_share"]
+            fwd = np.where(np.einsum("npk,npk->np", self.vel, self.hd) < 0, -1.0, 1.0)
+            kick = np.abs(rng.normal(0.0, p["burst_mm"], self.vel.shape[:2])) * fwd * burst
+            acc += kick[..., None] * self.hd
+        self.vel = self.vel + acc
         self.pos = self.pos + self.vel + rng.normal(0.0, p["sigma_p_mm"], self.pos.shape)
         self.hd = self.hd + rng.normal(0.0, p["sigma_heading_rad"], self.hd.shape)
         self.hd /= np.linalg.norm(self.hd, axis=-1, keepdims=True)
