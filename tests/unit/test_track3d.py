@@ -198,6 +198,32 @@ def test_view_ids_match_the_2d_tracks_the_3d_fish_project_onto():
     np.testing.assert_array_equal(front, np.where(out["frame"] == 1, -1, 7 - out["id"]))
 
 
+def test_the_motion_model_moments_match_its_parameters():
+    group, world, _ = _scene(2)
+    P, sa, share, kick = 20000, 0.05, 0.3, 1.5
+    vel = np.array([[2.0, 0.0, 0.0]])
+    params = {"particles": P, "sigma_a_mm": sa, "burst_share": share, "burst_mm": kick}
+    pf = ParticleFilter3D(group, world[0, :1], vel, [33], [5], params, np.random.default_rng(3))
+    pf.hd[:] = [1.0, 0.0, 0.0]  # the body along the motion
+    pf._predict()
+    dv = pf.vel[0] - vel[0]
+    # across the body: the white-noise acceleration alone
+    assert np.std(dv[:, 1:]) == pytest.approx(sa, rel=0.03)
+    # along it: a share of the particles kicked forward by |N(0, burst_mm)|
+    along = dv[:, 0]
+    assert np.mean(along > 4 * sa) == pytest.approx(share * 0.9, abs=0.03)  # |N| > 0.2
+    assert np.mean(along) == pytest.approx(share * kick * np.sqrt(2 / np.pi), rel=0.05)
+    assert (along > -5 * sa).all()  # never backwards
+    # heading noise: the body direction's random walk
+    params = {"particles": P, "sigma_heading_rad": 0.1}
+    pf2 = ParticleFilter3D(group, world[0, :1], vel, [33], [5], params, np.random.default_rng(4))
+    pf2.hd[:] = [1.0, 0.0, 0.0]
+    pf2._predict()
+    # the turn is the 2D noise across the body: Rayleigh, median sigma sqrt(2 ln 2)
+    turn = np.arccos(np.clip(pf2.hd[0, :, 0], -1, 1))
+    assert np.median(turn) == pytest.approx(0.1 * np.sqrt(2 * np.log(2)), rel=0.05)
+
+
 def test_bad_input_is_an_error():
     group, world, heading = _scene(2)
     rng = np.random.default_rng(0)
