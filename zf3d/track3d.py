@@ -501,9 +501,10 @@ def body_sizes(
     """Each fish's body length and width, mm, from the views where it swam alone.
 
     The length is the median over the fish's rows of :func:`zf3d.fuse3d.body_lengths`
-    (the view where lengths are steadiest); the width is the length times the median
-    minor / major ratio of that view's ellipses of fish alone in their blobs. A fish with
-    no length takes the median of the others'.
+    (the view where lengths are steadiest; where no view is steady enough, e.g. a short
+    recording, the ellipses' major axis at the fish's depth); the width is the length
+    times the median minor / major ratio of that view's ellipses of fish alone in their
+    blobs. A fish with no length takes the median of the others'.
 
     Parameters
     ----------
@@ -523,16 +524,14 @@ def body_sizes(
     Raises
     ------
     Zf3dError
-        No view saw any fish alone often enough to measure it.
+        No view saw any fish alone in its blob.
     """
     from zf3d.fuse3d import body_lengths
 
     lengths, view = body_lengths(group, fused, tracks2d, fps)
-    if view is None:
-        raise Zf3dError(
-            "track3d: no view saw the fish alone and swimming often enough to measure their "
-            "length; use fuse3d.method: link for this recording"
-        )
+    if view is None:  # too short or too still a recording: the plain scale at the fish's depth
+        lengths, view = _depth_scaled_lengths(group, fused, tracks2d)
+        log.warning("track3d: body lengths from view %s's ellipses at the fish's depth", view)
     per_id = pd.Series(lengths).groupby(fused["id"].to_numpy()).median()
     length = per_id.reindex(range(n_fish)).to_numpy(float)
     length = np.where(np.isfinite(length), length, np.nanmedian(length))
@@ -540,6 +539,30 @@ def body_sizes(
     alone = t[(t["n_in_blob"] == 1) & (t["major"] > 0)]
     ratio = float(np.median(alone["minor"] / alone["major"]))
     return length, length * ratio
+
+
+def _depth_scaled_lengths(group, fused, tracks2d) -> tuple[np.ndarray, str]:
+    """Per 3D row, the 2D ellipse's major axis (px) of a fish alone in its blob times the
+    depth over the focal length, in the view with the most such rows (NaN elsewhere)."""
+    best = None
+    for cam in group.cameras:
+        t, col = tracks2d.get(cam.name), f"id_{cam.name}"
+        if t is None or col not in fused or not {"major", "n_in_blob"} <= set(t):
+            continue
+        obs = t.loc[(t["n_in_blob"] == 1) & (t["id"] >= 0), ["frame", "id", "major"]]
+        obs = obs.rename(columns={"id": col}).drop_duplicates(["frame", col])
+        m = fused[["frame", col]].merge(obs, on=["frame", col], how="left")
+        depth = np.linalg.norm(fused[["x", "y", "z"]].to_numpy(float) - cam.center, axis=1)
+        lengths = m["major"].to_numpy(float) * depth / cam.K[0, 0]
+        n = int(np.isfinite(lengths).sum())
+        if n and (best is None or n > best[0]):
+            best = (n, lengths, cam.name)
+    if best is None:
+        raise Zf3dError(
+            "track3d: no view saw a fish alone in its blob, so there is no body size to "
+            "start from; use fuse3d.method: link for this recording"
+        )
+    return best[1], best[2]
 
 
 def view_ids(

@@ -11,7 +11,14 @@ from zf3d.camera import Camera, CameraGroup
 from zf3d.errors import Zf3dError
 from zf3d.synth import TANK_MM, scene_cameras
 from zf3d.track2d import unit_disc_points
-from zf3d.track3d import ParticleFilter3D, body_ellipses, coverage, track_labels, view_ids
+from zf3d.track3d import (
+    ParticleFilter3D,
+    body_ellipses,
+    body_sizes,
+    coverage,
+    track_labels,
+    view_ids,
+)
 
 LENGTH, WIDTH = 33.0, 5.0  # mm
 
@@ -222,6 +229,30 @@ def test_the_motion_model_moments_match_its_parameters():
     # the turn is the 2D noise across the body: Rayleigh, median sigma sqrt(2 ln 2)
     turn = np.arccos(np.clip(pf2.hd[0, :, 0], -1, 1))
     assert np.median(turn) == pytest.approx(0.1 * np.sqrt(2 * np.log(2)), rel=0.05)
+
+
+def test_body_sizes_of_a_short_recording_from_the_scale_at_depth():
+    group, world, _ = _scene(12)  # too few rows for fuse3d.body_lengths' steadiness test
+    rows3, rows2 = [], {v: [] for v in group.names}
+    for f in range(len(world)):
+        for i in range(2):
+            rows3.append((f, i, *world[f, i], *(10 + i for _ in group.names)))
+            for cam in group.cameras:
+                k = cam.K[0, 0] / np.linalg.norm(world[f, i] - cam.center)  # px per mm
+                rows2[cam.name].append((f, 10 + i, 0.0, 0.0, (30 + 4 * i) * k, 5 * k, 1))
+    fused = pd.DataFrame(
+        rows3, columns=["frame", "id", "x", "y", "z"] + [f"id_{v}" for v in group.names]
+    )
+    cols = ["frame", "id", "x", "y", "major", "minor", "n_in_blob"]
+    tracks2d = {v: pd.DataFrame(r, columns=cols) for v, r in rows2.items()}
+    length, width = body_sizes(group, fused, tracks2d, 3, 30.0)
+    # fish 2 is in no table: the others' median
+    np.testing.assert_allclose(length, [30.0, 34.0, 32.0], rtol=1e-6)
+    np.testing.assert_allclose(width, length * np.median([5 / 30, 5 / 34] * len(world)))
+    for t in tracks2d.values():
+        t["n_in_blob"] = 2  # never alone: no size to start from
+    with pytest.raises(Zf3dError, match="alone"):
+        body_sizes(group, fused, tracks2d, 3, 30.0)
 
 
 def test_bad_input_is_an_error():
