@@ -105,6 +105,9 @@ properties:
           lost_frames: {type: integer, minimum: 1, default: 3, description: "... after this many frames in a row, and re-starts where foreground no other fish covers pairs across the views."}
           duplicate_mm: {type: number, minimum: 0, default: 2.0, description: "Of two fish this close, the one with less foreground is lost, mm."}
           gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "A re-start pairs free foreground across the views within this ray distance, mm."}
+          width_scale: {type: number, exclusiveMinimum: 0, default: 1.0, description: "The particles' body width / the width measured from the 2D blobs' PCA ellipses (edge blur widens those)."}
+          burst_share: {type: number, minimum: 0, maximum: 1, default: 0.0, description: "Burst-and-coast: the share of particles kicked forward along the body each frame (0: off; 0.15 lowered RMSE by 0.2 mm on the synthetic A/B sets but cost 5-fish IDF1, docs/benchmarks.md)."}
+          burst_mm: {type: number, minimum: 0, default: 1.5, description: "The kick: |N(0, this)| mm per frame^2."}
       gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "Largest ray-to-ray distance of a cross-view pair (3D hypotheses and new tracks), mm."}
       link_gate_px: {type: number, exclusiveMinimum: 0, default: 30.0, description: "Largest distance between a track's projected prediction and a candidate, px."}
       isolated_continuity: {type: number, minimum: 0, default: 5.0, description: "Cost reduction (chi-square units of the innovation) per view for the 3D hypothesis that continues a track's 2D identity where the candidate is alone in its blob now and at the track's last frame (2D swaps happen in merges). Demo, 3 tracker seeds: 3D IDF1 0.774 -> 0.828 on average; 3 to 20 gave the same."}

@@ -38,6 +38,8 @@ DEFAULTS = {
     "power": 8.0,  # weight = (share on foreground) ** power, per view
     "sigma_a_mm": 0.5,  # white-noise acceleration, mm/frame^2
     "sigma_p_mm": 0.3,  # position noise, mm per frame
+    # the body's width / the width of the blobs' PCA ellipses (which edge blur widens)
+    "width_scale": 1.0,
     "burst_share": 0.0,  # share of particles that kick forward along the body each frame ...
     "burst_mm": 1.5,  # ... by |N(0, this)| mm/frame^2
     "sigma_heading_rad": 0.15,  # body direction random walk, rad per frame
@@ -664,6 +666,7 @@ def track(
         raise Zf3dError(f"fuse3d.track3d: unknown parameter(s) {sorted(unknown)}")
     start, velocity = start_from(fused, n_fish, fps)
     length, width = body_sizes(group, fused, tracks2d, n_fish, fps)
+    width = width * p.pop("width_scale")
     log.info(
         "track3d: %d of %d fish start from the linked tracks; lengths %s mm",
         int(np.isfinite(start).all(axis=1).sum()),
