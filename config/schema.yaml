@@ -105,7 +105,7 @@ properties:
           lost_frames: {type: integer, minimum: 1, default: 3, description: "... after this many frames in a row, and re-starts where foreground no other fish covers pairs across the views."}
           duplicate_mm: {type: number, minimum: 0, default: 2.0, description: "Of two fish this close, the one with less foreground is lost, mm."}
           gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "A re-start pairs free foreground across the views within this ray distance, mm."}
-          width_scale: {type: number, exclusiveMinimum: 0, default: 1.0, description: "The particles' body width / the width measured from the 2D blobs' PCA ellipses (edge blur widens those)."}
+          width_scale: {type: number, exclusiveMinimum: 0, default: 0.8, description: "The particles' body width / the width measured from the 2D blobs' PCA ellipses (edge blur widens those: synthetic fish 4.5-5.5 mm wide measure about 6). Synthetic stereo, 0.8 against 1.0: A/B sets IDF1 +0.02, switches 6.4 -> 3.6 (10 fish); 10-fish 1800-frame recording IDF1 0.827 -> 0.885, RMSE 1.95 -> 2.04 mm (docs/benchmarks.md)."}
           burst_share: {type: number, minimum: 0, maximum: 1, default: 0.0, description: "Burst-and-coast: the share of particles kicked forward along the body each frame (0: off; 0.15 lowered RMSE by 0.2 mm on the synthetic A/B sets but cost 5-fish IDF1, docs/benchmarks.md)."}
           burst_mm: {type: number, minimum: 0, default: 1.5, description: "The kick: |N(0, this)| mm per frame^2."}
       gate_mm: {type: number, exclusiveMinimum: 0, default: 5.0, description: "Largest ray-to-ray distance of a cross-view pair (3D hypotheses and new tracks), mm."}

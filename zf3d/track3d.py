@@ -39,7 +39,7 @@ DEFAULTS = {
     "sigma_a_mm": 0.5,  # white-noise acceleration, mm/frame^2
     "sigma_p_mm": 0.3,  # position noise, mm per frame
     # the body's width / the width of the blobs' PCA ellipses (which edge blur widens)
-    "width_scale": 1.0,
+    "width_scale": 0.8,
     "burst_share": 0.0,  # share of particles that kick forward along the body each frame ...
     "burst_mm": 1.5,  # ... by |N(0, this)| mm/frame^2
     "sigma_heading_rad": 0.15,  # body direction random walk, rad per frame
