@@ -70,13 +70,11 @@ def main() -> None:
     os.environ.setdefault("TQDM_DISABLE", "1")
     logging.disable(logging.INFO)
 
-    from zf3d.detect import detect_frame
     from zf3d.evaluate import evaluate
     from zf3d.fuse3d import fuse
     from zf3d.io.calibration import read_calibration
     from zf3d.io.video import FrameSource
-    from zf3d.track2d import DEFAULTS, MAX_FOREGROUND, sample_model
-    from zf3d.track3d import track_labels
+    from zf3d.track3d import label_stream, track_labels
 
     exp = a.experiment
     group = read_calibration(exp / "gt" / "cameras.yaml")
@@ -106,14 +104,6 @@ def main() -> None:
     length = np.where(np.isfinite(length), length, np.nanmedian(length))
     width = np.where(np.isfinite(width), width, np.nanmedian(width))
 
-    # Each view's background model, as track2d builds it.
-    p2 = dict(DEFAULTS)
-    models = []
-    for v in group.names:
-        src = FrameSource(exp / "videos" / f"{v}.mp4")
-        pv, bg, _ = sample_model(src.sample(int(p2["background_frames"])), p2, n)
-        models.append((src, pv, np.clip(np.rint(bg), 0, 255).astype(np.uint8)))
-
     rng = np.random.default_rng(a.seed)
     params = {
         "particles": a.particles,
@@ -128,19 +118,13 @@ def main() -> None:
     }
 
     def label_frames():
-        iters = [iter(m[0]) for m in models]
-        for f, frames in enumerate(zip(*iters, strict=False)):
+        # every view's label images as the workflow's track3d stage detects them
+        sources = [FrameSource(exp / "videos" / f"{v}.mp4") for v in group.names]
+        for f, labels in enumerate(label_stream(sources, None, n)):
             if a.frames and f >= a.frames:
                 return
-            if f < f0:
-                continue
-            labels = []
-            for frame, (_, pv, bg) in zip(frames, models, strict=True):
-                _, lab, _, _ = detect_frame(
-                    frame, bg, pv["polarity"], pv["threshold"], pv["min_area_px"], MAX_FOREGROUND
-                )
-                labels.append(lab)
-            yield labels
+            if f >= f0:
+                yield labels
 
     t0 = time.perf_counter()
     res = track_labels(
