@@ -12,6 +12,8 @@ min_version("8.0")
 configfile: f"{workflow.basedir}/config/config.yaml"
 
 
+# one line per error (and --config's strings read as numbers), then Snakemake's defaults
+wf.validate_config(config, f"{workflow.basedir}/config/schema.yaml")
 validate(config, f"{workflow.basedir}/config/schema.yaml")
 
 TARGETS = wf.targets(config)

@@ -43,8 +43,9 @@ def _setup_logging(logfile: str | None, verbose: bool = False) -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
-def _params(text: str | None) -> dict:
-    """``--params``: inline JSON, or a path to a YAML / JSON file."""
+def _params(text: str | None, section: str | None = None, flag: str = "--params") -> dict:
+    """``--params``: inline JSON, or a path to a YAML / JSON file; checked against the
+    workflow schema's ``section`` (config/schema.yaml) when given."""
     if not text:
         return {}
     if os.path.isfile(text):
@@ -53,9 +54,13 @@ def _params(text: str | None) -> dict:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise Zf3dError(f"--params: not JSON and not a file: {text[:60]!r} ({exc})") from exc
+            raise Zf3dError(f"{flag}: not JSON and not a file: {text[:60]!r} ({exc})") from exc
     if not isinstance(data, dict):
-        raise Zf3dError(f"--params: expected a mapping, got {type(data).__name__}")
+        raise Zf3dError(f"{flag}: expected a mapping, got {type(data).__name__}")
+    if section is not None:
+        from zf3d.workflow import check_section
+
+        check_section(data, section, flag)
     return data
 
 
@@ -140,7 +145,7 @@ def cmd_calibrate(a) -> None:
         extra = {"source": str(given)}
         log.info("calibration taken from %s", given)
     else:
-        result = calibrate.calibrate(exp, _params(a.params))
+        result = calibrate.calibrate(exp, _params(a.params, "calibrate"))
         group, extra = result.group, result.extra
         for name, info in extra.get("cameras", {}).items():
             log.info(
@@ -270,7 +275,9 @@ def cmd_track2d(a) -> None:
         t0 = time.perf_counter()
         shape = None if size is None else (size[1], size[0])
         try:
-            tracks = track2d.track_detections(det, exp.fish, _params(a.params), shape=shape)
+            tracks = track2d.track_detections(
+                det, exp.fish, _params(a.params, "track2d"), shape=shape
+            )
         except Zf3dError as err:
             raise Zf3dError(f"{exp.detections(a.view)}: {err}") from err
         write_table(tracks, out)
@@ -285,7 +292,7 @@ def cmd_track2d(a) -> None:
             out,
         )
         return
-    params = _params(a.params)
+    params = _params(a.params, "track2d")
     if a.join:  # chunks tracked as separate jobs: join them into the view's table
         tables = [read_table(c, TRACKS2D_COLUMNS) for c in a.join]
         write_table(track2d.join_chunk_tables(tables, params), out)
@@ -380,6 +387,9 @@ def cmd_fuse3d(a) -> None:
     from zf3d.io.tables import TRACKS2D_COLUMNS, atomic_path, read_table, write_table
     from zf3d.io.video import FrameSource
 
+    # the settings first: a typo fails before any data is read
+    params = with_defaults(_params(a.params, "fuse3d"))
+    detect_params = _params(a.detect_params, "track2d", "--detect-params")
     exp = load_experiment(a.experiment)
     out = Path(a.out)
     calib_path = Path(a.calibration) if a.calibration else out / "calibration.yaml"
@@ -387,7 +397,6 @@ def cmd_fuse3d(a) -> None:
     tdir = Path(a.tracks2d) if a.tracks2d else out / "tracks2d"
     tracks = {v: read_table(tdir / f"{v}.csv", TRACKS2D_COLUMNS) for v in exp.views}
     fps = _fps(exp, [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)])
-    params = with_defaults(_params(a.params))
     sources = None
     if params["method"] == "track3d":
         from zf3d.io.video import view_sources
@@ -395,12 +404,21 @@ def cmd_fuse3d(a) -> None:
         no_video = [v for v in exp.views if exp.video(v) is None]
         if no_video:
             raise Zf3dError(
-                f"{exp.root / 'experiment.yaml'}: fuse3d.method track3d reads the videos, and "
-                f"view(s) {no_video} have none; use fuse3d.method: link"
+                f"fuse3d.method track3d reads every view's video, and view(s) {no_video} of "
+                f"{exp.root / 'experiment.yaml'} have only detections; set fuse3d.method: "
+                "link in the workflow config (or --params)"
             )
         srcs = view_sources(exp)
         sources = [_view_source(exp, v, srcs[v]) for v in group.names]
-    res = fuse(group, tracks, exp.fish, fps, params, sources, _params(a.detect_params))
+    res = fuse(
+        group,
+        tracks,
+        exp.fish,
+        fps,
+        params,
+        sources,
+        detect_params,
+    )
     write_table(res, out / "tracks3d.csv")
     meta = {
         "file": "tracks3d.csv",
@@ -455,7 +473,7 @@ def cmd_export(a) -> None:
     )
     from zf3d.io.video import view_sources
 
-    p = _params(a.params)
+    p = _params(a.params, "export")
     exp = load_experiment(a.experiment)
     out = Path(a.out)
     sources = list(view_sources(exp).values())
@@ -554,7 +572,7 @@ def cmd_evaluate_experiment(a) -> None:
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import read_table
 
-    p = _params(a.params)
+    p = _params(a.params, "evaluate")
     exp = load_experiment(a.experiment)
     out = Path(a.out)
     report = {}
@@ -618,7 +636,7 @@ def cmd_planar(a) -> None:
             f"{exp.root / 'experiment.yaml'}: planar is for one view, this experiment has "
             f"{exp.views}; its 3D tracks come from zf3d fuse3d"
         )
-    p = planar.params_with_defaults(_params(a.params))
+    p = planar.params_with_defaults(_params(a.params, "planar"))
     out = Path(a.out)
     view = exp.views[0]
     group = read_calibration(out / "calibration.yaml").subset([view])
@@ -880,7 +898,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-len", type=int, default=10, help="shortest confident segment, frames")
 
     p = stage(
-        "fuse3d", cmd_fuse3d, "associate views, triangulate, link, smooth -> OUT/tracks3d.csv"
+        "fuse3d",
+        cmd_fuse3d,
+        "associate views, triangulate, link (method link) or follow the fish through the "
+        "videos in 3D (method track3d), smooth -> OUT/tracks3d.csv",
     )
     p.add_argument("--params", help="the fuse3d config section, as JSON or a YAML file")
     p.add_argument(
@@ -974,6 +995,8 @@ def main(argv: list[str] | None = None) -> int:
     except Zf3dError as exc:
         root = logging.getLogger()
         root.handlers = [h for h in root.handlers if isinstance(h, logging.FileHandler)]
+        if not root.handlers:  # else logging's last-resort handler prints it a second time
+            root.addHandler(logging.NullHandler())
         log.error("%s", exc)  # into the rule's log file; the console gets one line below
         print(f"zf3d {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -45,6 +45,7 @@ from zf3d.camera import CameraGroup, closest_point_to_rays, ray_distance, triang
 from zf3d.errors import Zf3dError
 from zf3d.io.tables import COV_COLUMNS, covariance_columns, covariance_matrices
 from zf3d.kalman import CVKalman, fit_noise
+from zf3d.progress import progress
 
 log = logging.getLogger(__name__)
 
@@ -426,7 +427,7 @@ def link3d(
             resid_sigma,
             p["pairing_gate"] * resid_sigma,
         )
-    for fi, f in enumerate(tqdm(frames, desc="link3d", unit="frame", leave=False)):
+    for fi, f in enumerate(progress(frames, len(frames), "link3d", log)):
         active = np.flatnonzero((fi - last) <= p["max_gap_frames"])
         stored.clear()
         used = [np.zeros(vw.xy.shape[1], int) for vw in views]

@@ -39,7 +39,6 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
-from tqdm import tqdm
 
 from zf3d import stitch as stitching
 from zf3d.detect import (
@@ -64,6 +63,7 @@ from zf3d.kernels import (
     label_fractions,
     point_boxes,
 )
+from zf3d.progress import progress
 from zf3d.threads import prefetch, prefetch_process
 
 log = logging.getLogger(__name__)
@@ -1524,7 +1524,7 @@ def _run(
     early: list[tuple[int, tuple]] = []
     backward: ParticleTracker | None = None
     for t, (labels, blobs) in enumerate(
-        tqdm(observations, total=n_frames, desc="track2d", disable=None), start=first_frame
+        progress(observations, n_frames, "track2d", log), start=first_frame
     ):
         out = tracker.update(labels, blobs, t)
         seen += 1

@@ -9,9 +9,16 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
+
 from zf3d.errors import Zf3dError
 from zf3d.export import export_paths
-from zf3d.io.experiment import Experiment, find_experiments, load_experiment
+from zf3d.io.experiment import Experiment, find_experiments, load_experiment, validate
+
+# The workflow's config schema (defaults and meanings); the CLI checks --params against
+# its sections too.
+CONFIG_SCHEMA = Path(__file__).resolve().parents[1] / "config" / "schema.yaml"
+CONFIG_SOURCE = "workflow config (config/config.yaml, --configfile, --config)"
 
 
 @dataclass(frozen=True)
@@ -244,3 +251,70 @@ def exp_dir(tgt: Target | Unloadable) -> str:
 def export_outputs(kind: str) -> list[str]:
     """Output patterns of the exports of one track table (``{out}`` stays a wildcard)."""
     return [str(p) for p in export_paths("{out}", kind).values()]
+
+
+def config_schema(path: str | Path = CONFIG_SCHEMA) -> dict:
+    """The workflow's JSON schema (``config/schema.yaml``) as a dict."""
+    return yaml.safe_load(Path(path).read_text())
+
+
+def validate_config(config: dict, schema_path: str | Path = CONFIG_SCHEMA) -> None:
+    """Check the workflow config in one line per error, before Snakemake fills the defaults.
+
+    ``snakemake --config key='{a: 1}'`` hands nested values over as strings: a string
+    where the schema wants a number or a boolean is read as YAML first, so ``'1000'``
+    counts as 1000.
+
+    Raises
+    ------
+    Zf3dError
+        The first invalid value, with its key path (and the allowed keys for an unknown
+        one).
+    """
+    schema = config_schema(schema_path)
+    coerce_strings(config, schema)
+    validate(config, schema, Path(CONFIG_SOURCE))
+
+
+def check_section(params: dict, section: str, source: str) -> None:
+    """Check one config section (a stage's ``--params``) against the workflow schema.
+
+    Raises
+    ------
+    Zf3dError
+        As :func:`validate_config`, naming ``source`` and the section.
+    """
+    if not CONFIG_SCHEMA.is_file():  # an installed copy without the repository
+        return
+    schema = config_schema()["properties"][section]
+    validate(params, schema, Path(f"{source} ({section} section)"))
+
+
+_SCALARS = {"integer": (int,), "number": (int, float), "boolean": (bool,), "null": (type(None),)}
+
+
+def coerce_strings(data, schema: dict):
+    """Replace, in place, strings where ``schema`` wants numbers or booleans by their YAML
+    value (when it has the wanted type); returns the (possibly new) value."""
+    if isinstance(data, dict):
+        props = schema.get("properties", {})
+        for k, v in data.items():
+            if k in props:
+                data[k] = coerce_strings(v, props[k])
+        return data
+    if isinstance(data, list) and isinstance(schema.get("items"), dict):
+        for i, v in enumerate(data):
+            data[i] = coerce_strings(v, schema["items"])
+        return data
+    types = schema.get("type", [])
+    types = [types] if isinstance(types, str) else list(types)
+    if isinstance(data, str) and "string" not in types:
+        wanted = tuple(t for name in types for t in _SCALARS.get(name, ()))
+        if wanted:
+            try:
+                value = yaml.safe_load(data)
+            except yaml.YAMLError:
+                return data
+            if isinstance(value, wanted) and (bool in wanted or not isinstance(value, bool)):
+                return value
+    return data

@@ -4,8 +4,10 @@ from pathlib import Path
 import pytest
 import yaml
 
+from zf3d import cli
+from zf3d.errors import Zf3dError
 from zf3d.io.experiment import validate
-from zf3d.workflow import Target, Unloadable, json_arg, targets
+from zf3d.workflow import Target, Unloadable, json_arg, targets, validate_config
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -119,3 +121,53 @@ def test_fuse3d_reads_videos_and_detection_settings_only_with_track3d(tmp_path):
         (exp / "videos" / f"{v}.mp4").write_bytes(b"")
     tgt = next(iter(targets({"experiments": [str(exp)], "results": str(tmp_path / "r")}).values()))
     assert [Path(p).name for p in fuse3d_videos(tgt, cfg)] == ["top.mp4", "front.mp4"]
+
+
+def test_config_strings_from_the_command_line_are_read_as_numbers():
+    # snakemake --config fuse3d='{track3d: {particles: 1000}}' hands over '1000'
+    cfg = {
+        "fuse3d": {"method": "track3d", "track3d": {"particles": "1000", "power": "4.5"}},
+        "track2d": {"seed": "1"},
+        "calibrate": {"fix_k3": "false"},
+    }
+    validate_config(cfg)
+    assert cfg["fuse3d"]["track3d"] == {"particles": 1000, "power": 4.5}
+    assert cfg["track2d"]["seed"] == 1 and cfg["calibrate"]["fix_k3"] is False
+    assert cfg["fuse3d"]["method"] == "track3d"  # strings stay strings
+    for bad in ("1.5", "true", "many"):  # not an integer: still an error
+        with pytest.raises(Zf3dError, match="track2d/seed"):
+            validate_config({"track2d": {"seed": bad}})
+
+
+@pytest.mark.parametrize(
+    "section, needles",
+    [
+        ({"track3d": {"particles": -5}}, ["fuse3d/track3d/particles", "-5", "minimum"]),
+        ({"track3d": {"foo": 1}}, ["'foo'", "allowed keys", "particles"]),
+        ({"method": "trak3d"}, ["fuse3d/method", "'trak3d'", "link"]),
+        ({"track3d": {"width_scale": 0}}, ["width_scale", "0"]),
+    ],
+)
+def test_config_errors_are_one_line_naming_the_key(section, needles):
+    with pytest.raises(Zf3dError) as err:
+        validate_config({"fuse3d": section})
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith("workflow config")
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+
+
+def test_cli_params_are_checked_before_any_data_is_read(tmp_path, capsys):
+    # the experiment does not even exist: the settings fail first, in one line
+    out = tmp_path / "out"
+    bad = json.dumps({"method": "track3d", "track3d": {"seed": "abc"}})
+    code = cli.main(["fuse3d", str(tmp_path / "nowhere"), "--out", str(out), "--params", bad])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err  # printed once, not twice
+    assert err[0].startswith("zf3d fuse3d: error: --params (fuse3d section): track3d/seed")
+    assert not out.exists()
+    code = cli.main(
+        ["fuse3d", str(tmp_path / "x"), "--out", str(out), "--detect-params", '{"thresh": 3}']
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "--detect-params (track2d section)" in err[-1] and "allowed" in err[-1]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import logging
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -407,16 +408,26 @@ def _grey(frame: np.ndarray) -> np.ndarray:
     return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
 
 
+_QUIET = {"lock": threading.Lock(), "depth": 0, "level": None}
+
+
 @contextlib.contextmanager
 def _quiet_opencv():
     """OpenCV's warnings off (it warns that BGR conversion is off, each time it opens)."""
-    # the level is the process's: a read in another thread meanwhile is quiet too
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    # The level is the process's: it is restored only when the last of the threads reading
+    # at once leaves (two views read in a prefetch thread while the main thread opens one).
+    with _QUIET["lock"]:
+        if _QUIET["depth"] == 0:
+            _QUIET["level"] = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+        _QUIET["depth"] += 1
     try:
         yield
     finally:
-        cv2.utils.logging.setLogLevel(level)
+        with _QUIET["lock"]:
+            _QUIET["depth"] -= 1
+            if _QUIET["depth"] == 0:
+                cv2.utils.logging.setLogLevel(_QUIET["level"])
 
 
 class _LumaCapture:
