@@ -1194,13 +1194,16 @@ def fuse(
             group, sources, res, tracks, n_fish, fps, p["track3d"], params2d, p["link_gate_px"]
         )
         res = smooth_tracks(linked, fps, p)
+    # track3d's positions are no triangulations: no reprojection error to report
+    reproj = res["reproj_px"].dropna()
     log.info(
-        "fused %d views: %d measured 3D points, %d 3D rows for %d ids, median reprojection %.2f px",
+        "fused %d views (%s): %d measured 3D points, %d 3D rows for %d ids%s",
         len(group),
+        p["method"],
         len(linked),
         len(res),
         res["id"].nunique(),
-        float(np.nanmedian(res["reproj_px"])) if res["reproj_px"].notna().any() else float("nan"),
+        f", median reprojection {reproj.median():.2f} px" if len(reproj) else "",
     )
     return res
 

@@ -5,7 +5,10 @@ foreground) lifted to 3D: each fish is a set of particles over its 3D position, 
 and body direction; a particle's body (the fish's length and width along its direction)
 is projected into every calibrated view as an ellipse, and its weight is the product over
 the views of that share. A fish merged with others in one view is told apart by the
-other view, with no 2D tracking and no cross-view pairing step.
+other view, with no 2D tracking and no cross-view pairing step. The linked tracks'
+measured positions (the 2D trackers' ellipse centres triangulated) add a second, identity-
+free likelihood term (``link_weight``): the position error falls by 0.4 mm, the identities
+stay within the runs' spread (docs/benchmarks.md).
 
 Pure numpy core (plus the compiled ellipse kernels of :mod:`zf3d.kernels`): label images
 in, a 3D track table out (:func:`track_labels`). :func:`track` is the workflow's
@@ -40,6 +43,10 @@ DEFAULTS = {
     "sigma_p_mm": 0.3,  # position noise, mm per frame
     # the body's width / the width of the blobs' PCA ellipses (which edge blur widens)
     "width_scale": 0.8,
+    # A particle within link_sigma_mm of a linked 3D point (any fish's) weighs up to
+    # 1 + link_weight more, before the power (0: the images alone)
+    "link_weight": 0.5,
+    "link_sigma_mm": 3.0,
     "burst_share": 0.0,  # share of particles that kick forward along the body each frame ...
     "burst_mm": 1.5,  # ... by |N(0, this)| mm/frame^2
     "sigma_heading_rad": 0.15,  # body direction random walk, rad per frame
@@ -218,13 +225,17 @@ class ParticleFilter3D:
         self.hd = self.hd + rng.normal(0.0, p["sigma_heading_rad"], self.hd.shape)
         self.hd /= np.linalg.norm(self.hd, axis=-1, keepdims=True)
 
-    def step(self, labels: list[np.ndarray]) -> np.ndarray:
+    def step(self, labels: list[np.ndarray], points: np.ndarray | None = None) -> np.ndarray:
         """Advance one frame.
 
         Parameters
         ----------
         labels : list of ndarray, each (h, w), int32
             Every view's label image (0 = background, ``k`` = blob k).
+        points : ndarray, shape (k, 3), optional
+            Measured 3D positions of fish this frame (mm, no identities; :func:`linked_points`):
+            a particle at distance ``d`` from the nearest has its eq. (8) product times
+            ``1 + link_weight * exp(-d^2 / (2 link_sigma_mm^2))``.
 
         Returns
         -------
@@ -258,6 +269,12 @@ class ParticleFilter3D:
             lik *= share + _FLOOR
             shares.append(share)
             owns.append(own)
+        if points is not None and len(points) and p["link_weight"] > 0:
+            # measured positions of some fish, whichever: where the particles lag behind
+            # a fish, they pull them onto it
+            pts = np.asarray(points, float).reshape(-1, 3)
+            d2 = ((self.pos[:, :, None] - pts[None, None]) ** 2).sum(-1).min(axis=2)
+            lik *= 1.0 + p["link_weight"] * np.exp(-0.5 * d2 / p["link_sigma_mm"] ** 2)
         w = lik ** p["power"]
         w /= w.sum(axis=1, keepdims=True)
         self.estimate = (w[..., None] * self.pos).sum(axis=1)
@@ -383,6 +400,7 @@ def track_labels(
     params: dict | None,
     rng: np.random.Generator,
     first_frame: int = 0,
+    points: dict | None = None,
 ) -> pd.DataFrame:
     """Track ``n`` fish through a sequence of label images.
 
@@ -395,6 +413,8 @@ def track_labels(
         As :class:`ParticleFilter3D`.
     first_frame : int
         Frame number of the first item.
+    points : dict of int to ndarray, optional
+        Per frame number, measured 3D fish positions (k, 3), mm (``step``'s ``points``).
 
     Returns
     -------
@@ -408,7 +428,7 @@ def track_labels(
     frame, ids, pos, cov, views, jumped = [], [], [], [], [], []
     seen_before = np.zeros(len(start), bool)
     for k, labels in enumerate(frames):
-        est = pf.step(labels)
+        est = pf.step(labels, None if points is None else points.get(first_frame + k))
         seen = np.flatnonzero(np.isfinite(est).all(axis=1))
         frame.append(np.full(seen.size, first_frame + k))
         ids.append(seen)
@@ -567,6 +587,41 @@ def _depth_scaled_lengths(group, fused, tracks2d) -> tuple[np.ndarray, str]:
     return best[1], best[2]
 
 
+def linked_points(fused: pd.DataFrame, tracks2d: dict) -> dict[int, np.ndarray]:
+    """Per frame, the linked 3D positions that are measurements: seen in two views or more,
+    and alone in its blob in at least one.
+
+    In a merge in every view the linked position is the 2D trackers' guess, not a
+    measurement (with those positions too: A/B sets IDF1 5 fish 0.902, 10 fish 0.934,
+    against 0.924 and 0.951 without; the long recording 0.862 against 0.850).
+
+    Parameters
+    ----------
+    fused : DataFrame
+        :func:`zf3d.fuse3d.fuse`'s ``link`` tracks: ``frame, x, y, z`` (mm), ``n_views``,
+        ``id_<view>``.
+    tracks2d : dict of str to DataFrame
+        ``frame, id, n_in_blob`` per view.
+
+    Returns
+    -------
+    dict of int to ndarray, shape (k, 3)
+        mm, no identities.
+    """
+    seen = fused[fused["n_views"] >= 2]
+    alone = np.zeros(len(seen), bool)
+    for v, t in tracks2d.items():
+        col = f"id_{v}"
+        if col not in seen or "n_in_blob" not in t:
+            continue
+        nib = t[["frame", "id", "n_in_blob"]].rename(columns={"id": col})
+        nib = nib[nib[col] >= 0].drop_duplicates(["frame", col])
+        m = seen[["frame", col]].merge(nib, on=["frame", col], how="left")
+        alone |= m["n_in_blob"].to_numpy(float) == 1
+    seen = seen[alone]
+    return {int(f): g[["x", "y", "z"]].to_numpy(float) for f, g in seen.groupby("frame")}
+
+
 def view_ids(
     group: CameraGroup, tracks3d: pd.DataFrame, tracks2d: dict, gate_px: float
 ) -> pd.DataFrame:
@@ -629,8 +684,9 @@ def track(
 
     The fish start from the linked 3D tracks (:func:`zf3d.fuse3d.fuse`) at frame 0, with
     their body sizes (:func:`body_sizes`); a fish those tracks miss at frame 0 starts
-    where foreground nobody covers pairs across the views. From there only the videos
-    count.
+    where foreground nobody covers pairs across the views. From there the particles are
+    weighed by the videos and, with ``link_weight``, by the linked tracks' measured
+    positions (:func:`linked_points`, no identities).
 
     Parameters
     ----------
@@ -658,7 +714,7 @@ def track(
         :func:`track_labels`'s table with ``id_<view>``, ``shared`` (False) and
         ``reproj_px`` (NaN), the rows :func:`zf3d.fuse3d.smooth_tracks` takes.
     """
-    from tqdm import tqdm
+    from zf3d.progress import progress
 
     p = {**DEFAULTS, "seed": 0, **(params or {})}
     unknown = set(p) - set(DEFAULTS) - {"seed"}
@@ -676,10 +732,11 @@ def track(
     n_frames = min(len(s) for s in sources)
     # decoding and detection run ahead in a thread (OpenCV releases the GIL)
     labels = prefetch(label_stream(sources, params2d, n_fish), PREFETCH_FRAMES)
-    frames = tqdm(labels, total=n_frames, desc="track3d", unit="frame")
+    frames = progress(labels, n_frames, "track3d", log)
     rng = np.random.default_rng(int(p.pop("seed")))
     t0 = time.perf_counter()
-    res = track_labels(group, frames, start, velocity, length, width, p, rng)
+    pts = linked_points(fused, tracks2d)
+    res = track_labels(group, frames, start, velocity, length, width, p, rng, points=pts)
     n = res["frame"].nunique()
     log.info("track3d: %d frames at %.1f frames/s", n, n / max(time.perf_counter() - t0, 1e-9))
     res = view_ids(group, res, tracks2d, link_gate_px)

@@ -16,6 +16,7 @@ from zf3d.track3d import (
     body_ellipses,
     body_sizes,
     coverage,
+    linked_points,
     track_labels,
     view_ids,
 )
@@ -272,3 +273,60 @@ def test_bad_input_is_an_error():
     with pytest.raises(Zf3dError, match="label images"):
         pf.step([np.zeros((512, 640), np.int32)])
     assert isinstance(group, CameraGroup)
+
+
+def _burst_scene(frames=30):
+    """Fish 0 swims at 0.5 mm/frame along x and bursts to 2.5 mm/frame at frame 10; fish 1
+    rests 40 mm away. Returns the cameras, the centres (frames, 2, 3), the directions."""
+    group, R_tank, t_tank = scene_cameras((640, 512))
+    tx, ty, tz = TANK_MM
+    speed = np.where(np.arange(frames) < 10, 0.5, 2.5)
+    x = np.cumsum(speed) - 60.0
+    tank = np.zeros((frames, 2, 3))
+    tank[:, 0] = np.column_stack([tx / 2 + x, np.full(frames, ty / 2), np.full(frames, tz / 2)])
+    tank[:, 1] = [tx / 2 - 20.0, ty / 2 + 40.0, tz / 2]
+    world = tank @ R_tank.T + t_tank
+    heading = np.broadcast_to(R_tank @ np.array([1.0, 0.0, 0.0]), (frames, 2, 3))
+    return group, world, heading
+
+
+def test_linked_points_pull_the_particles_onto_a_fish_they_lag_behind():
+    group, world, heading = _burst_scene()
+    frames = _render(group, world, heading)
+    vel = world[1] - world[0]
+    points = {f: world[f] for f in range(len(world))}  # measured positions, no identities
+
+    def run(params, pts):
+        out = track_labels(
+            group, frames, world[0], vel, [LENGTH] * 2, [WIDTH] * 2,
+            {"particles": 300, **params}, np.random.default_rng(3), points=pts,
+        )  # fmt: skip
+        est = out.sort_values(["frame", "id"])[["x", "y", "z"]].to_numpy().reshape(-1, 2, 3)
+        return np.linalg.norm(est - world, axis=-1)[:, 0]
+
+    alone, pulled = run({"link_weight": 0.0}, points), run({"link_weight": 0.5}, points)
+    # the burst: the images alone lag behind it, the measured positions pull the filter on
+    assert pulled[10:20].mean() < 0.6 * alone[10:20].mean(), (pulled[10:20], alone[10:20])
+    assert pulled.max() < 1.5 and alone.max() > 2.0
+    # link_weight 0 is the images alone, whatever the points
+    np.testing.assert_array_equal(alone, run({"link_weight": 0.0}, None))
+
+
+def test_linked_points_are_the_measured_rows_alone_in_some_view():
+    fused = pd.DataFrame(
+        {
+            "frame": [0, 0, 0, 1],
+            "x": [1.0, 2.0, 3.0, 4.0], "y": 0.0, "z": 0.0,
+            "n_views": [2, 2, 1, 2],  # row 2: one view only (a ray, not a point)
+            "id_top": [0, 1, 2, 0],
+            "id_front": [5, 6, 7, -1],
+        }
+    )  # fmt: skip
+    tracks2d = {
+        # frame 0: fish 0 alone in the top view; fish 1 merged in both views
+        "top": pd.DataFrame({"frame": [0, 0, 0, 1], "id": [0, 1, 2, 0], "n_in_blob": [1, 2, 1, 2]}),
+        "front": pd.DataFrame({"frame": [0, 0, 0], "id": [5, 6, 7], "n_in_blob": [2, 2, 1]}),
+    }
+    pts = linked_points(fused, tracks2d)
+    assert list(pts) == [0]  # frame 1's fish is merged in the top view and unseen in the front
+    np.testing.assert_array_equal(pts[0], [[1.0, 0.0, 0.0]])
