@@ -667,12 +667,17 @@ def cmd_planar(a) -> None:
     )
 
 
+def _meta(meta_path: Path) -> dict:
+    """``tracks3d.meta.yaml`` as a dict ({} when there is none)."""
+    from zf3d.io.experiment import load_yaml
+
+    return load_yaml(meta_path) if meta_path.is_file() else {}
+
+
 def _up3d(meta_path: Path) -> tuple[float, float, float]:
     """Up in the 3D frame: towards the first camera (assumed above the tank) in a camera
     frame, +z in a world frame given by the experiment."""
-    from zf3d.io.experiment import load_yaml
-
-    meta = load_yaml(meta_path) if meta_path.is_file() else {}
+    meta = _meta(meta_path)
     return (
         (0.0, 0.0, -1.0)
         if str(meta.get("frame", "camera:")).startswith("camera:")
@@ -715,6 +720,7 @@ def cmd_report(a) -> None:
         evaluation=json.loads(ev.read_text()) if ev.is_file() else None,
         fps=exp.fps or next((s.fps for s in sources if s.fps), None),
         up3d=_up3d(out / "tracks3d.meta.yaml"),
+        method3d=_meta(out / "tracks3d.meta.yaml").get("method"),
     )
     dest = out / "report.html"
     runtimes = _rule_runtimes(out / "logs")

@@ -191,6 +191,7 @@ def build_report(
     evaluation: dict | None = None,
     fps: float | None = None,
     up3d: tuple[float, float, float] = (0.0, 0.0, -1.0),
+    method3d: str | None = None,
 ) -> str:
     """The HTML text of an experiment's report.
 
@@ -217,6 +218,8 @@ def build_report(
     up3d : tuple of float
         The 3D frame's up direction, for the Open3D views (see
         :func:`zf3d.view3d.render_views`).
+    method3d : str, optional
+        The 3D stage's method (``link`` or ``track3d``, from ``tracks3d.meta.yaml``).
 
     Returns
     -------
@@ -230,7 +233,9 @@ def build_report(
     parts = [f"<h1>zf3d report: {html.escape(name)}</h1>"]
     n_frames = max((int(t["frame"].max()) + 1 for t in tracks2d.values() if len(t)), default=0)
     views = ", ".join(tracks2d) or "-"
-    mode = "stereo (3D)" if tracks3d is not None else "monocular (2D)"
+    mode = "monocular (2D)"
+    if tracks3d is not None:
+        mode = f"stereo (3D, fuse3d method {method3d})" if method3d else "stereo (3D)"
     parts.append(
         f'<p class="note">{n_fish} fish, {n_frames} frames'
         + (f" at {fps:g} fps" if fps else "")

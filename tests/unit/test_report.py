@@ -32,7 +32,9 @@ def _report():
     calib = {"cameras": {"top": {"rms_px": 0.1, "stereo_rms_px": 0.12, "n_images": 20}}}
     ev = {"3d": {"mota": 0.9, "idf1": 0.95, "num_switches": 1, "threshold": 10.0}}
     summary = pd.DataFrame({"id": [0, 1, 2], "frames": [120] * 3})
-    return build_report("exp1", 3, {"top": t2}, t3, summary, calib, None, ev, fps=30.0)
+    return build_report(
+        "exp1", 3, {"top": t2}, t3, summary, calib, None, ev, fps=30.0, method3d="track3d"
+    )
 
 
 def test_report_is_self_contained_with_every_section():
@@ -52,7 +54,7 @@ def test_report_is_self_contained_with_every_section():
     assert len(srcs) >= 5 and all(s.startswith("data:image/png;base64,") for s in srcs)
     assert "http://" not in text and "https://" not in text  # nothing fetched
     assert "top: 2 decisions" in text  # the two fish leaving the merge
-    assert "stereo (3D)" in text
+    assert "stereo (3D, fuse3d method track3d)" in text  # which 3D stage made the tracks
 
 
 def test_report_without_3d_calibration_or_crossings():
