@@ -410,15 +410,7 @@ def cmd_fuse3d(a) -> None:
             )
         srcs = view_sources(exp)
         sources = [_view_source(exp, v, srcs[v]) for v in group.names]
-    res = fuse(
-        group,
-        tracks,
-        exp.fish,
-        fps,
-        params,
-        sources,
-        detect_params,
-    )
+    res = fuse(group, tracks, exp.fish, fps, params, sources, detect_params)
     write_table(res, out / "tracks3d.csv")
     meta = {
         "file": "tracks3d.csv",
