@@ -834,6 +834,32 @@ def _gap_rows(linked: pd.DataFrame, max_gap: int) -> pd.DataFrame:
     return out.assign(n_views=0, shared=False, _fill=True)
 
 
+def view_rows(linked: pd.DataFrame, t: pd.DataFrame, view: str, columns: list[str]) -> pd.DataFrame:
+    """Per 3D row, the columns of the 2D row it used in ``view`` (through ``id_<view>``).
+
+    Parameters
+    ----------
+    linked : DataFrame
+        ``frame, id_<view>`` (the 2D id used, -1 if none).
+    t : DataFrame
+        The view's 2D tracks: ``frame, id`` and ``columns``.
+    view : str
+    columns : list of str
+
+    Returns
+    -------
+    DataFrame
+        ``columns``, one row per row of ``linked`` in its order (default index), NaN where
+        the 3D row used no 2D row of the view (external detections carry id -1: nothing
+        to look up).
+    """
+    col = f"id_{view}"
+    obs = t[["frame", "id", *columns]].rename(columns={"id": col})
+    obs = obs[obs[col] >= 0].drop_duplicates(["frame", col])
+    m = linked[["frame", col]].reset_index(drop=True).merge(obs, on=["frame", col], how="left")
+    return m[columns]
+
+
 def body_lengths(
     group: CameraGroup,
     linked: pd.DataFrame,
@@ -886,10 +912,7 @@ def body_lengths(
         col = f"id_{v}"
         if col not in linked or not {"major", "n_in_blob"} <= set(t) or v not in group.names:
             continue
-        obs = t[["frame", "id", "major", "n_in_blob"]].rename(columns={"id": col})
-        # (external detections carry no 2D identity, id -1: nothing to look up)
-        obs = obs[obs[col] >= 0].drop_duplicates(["frame", col])
-        m = linked[["frame", col]].merge(obs, on=["frame", col], how="left")
+        m = view_rows(linked, t, v, ["major", "n_in_blob"])
         ok = (m["n_in_blob"].to_numpy(float) == 1) & np.isfinite(m["major"].to_numpy(float))
         ok &= np.isfinite(X).all(axis=1) & moving
         if ok.sum() < LENGTH_MIN_ROWS:
@@ -1071,9 +1094,7 @@ def relink(
         col = f"id_{v}"
         if col not in linked or "n_in_blob" not in t or v in unlinked:
             continue
-        nib = t[["frame", "id", "n_in_blob"]].rename(columns={"id": col, "n_in_blob": "_n"})
-        m = linked[["frame", col]].merge(nib, on=["frame", col], how="left")
-        n_v = m["_n"].to_numpy(float)
+        n_v = view_rows(linked, t, v, ["n_in_blob"])["n_in_blob"].to_numpy(float)
         alone_2d |= n_v == 1
         group = np.fmin(group, np.where(n_v >= 1, n_v, np.inf))
     # The first and last frames of a fish's run alone are not used for the links: there

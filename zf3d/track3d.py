@@ -566,16 +566,17 @@ def body_sizes(
 def _depth_scaled_lengths(group, fused, tracks2d) -> tuple[np.ndarray, str]:
     """Per 3D row, the 2D ellipse's major axis (px) of a fish alone in its blob times the
     depth over the focal length, in the view with the most such rows (NaN elsewhere)."""
+    from zf3d.fuse3d import view_rows
+
     best = None
     for cam in group.cameras:
         t, col = tracks2d.get(cam.name), f"id_{cam.name}"
         if t is None or col not in fused or not {"major", "n_in_blob"} <= set(t):
             continue
-        obs = t.loc[(t["n_in_blob"] == 1) & (t["id"] >= 0), ["frame", "id", "major"]]
-        obs = obs.rename(columns={"id": col}).drop_duplicates(["frame", col])
-        m = fused[["frame", col]].merge(obs, on=["frame", col], how="left")
+        m = view_rows(fused, t, cam.name, ["major", "n_in_blob"])
+        major = np.where(m["n_in_blob"].to_numpy(float) == 1, m["major"].to_numpy(float), np.nan)
         depth = np.linalg.norm(fused[["x", "y", "z"]].to_numpy(float) - cam.center, axis=1)
-        lengths = m["major"].to_numpy(float) * depth / cam.K[0, 0]
+        lengths = major * depth / cam.K[0, 0]
         n = int(np.isfinite(lengths).sum())
         if n and (best is None or n > best[0]):
             best = (n, lengths, cam.name)
@@ -608,16 +609,15 @@ def linked_points(fused: pd.DataFrame, tracks2d: dict) -> dict[int, np.ndarray]:
     dict of int to ndarray, shape (k, 3)
         mm, no identities.
     """
+    from zf3d.fuse3d import view_rows
+
     seen = fused[fused["n_views"] >= 2]
     alone = np.zeros(len(seen), bool)
     for v, t in tracks2d.items():
         col = f"id_{v}"
         if col not in seen or "n_in_blob" not in t:
             continue
-        nib = t[["frame", "id", "n_in_blob"]].rename(columns={"id": col})
-        nib = nib[nib[col] >= 0].drop_duplicates(["frame", col])
-        m = seen[["frame", col]].merge(nib, on=["frame", col], how="left")
-        alone |= m["n_in_blob"].to_numpy(float) == 1
+        alone |= view_rows(seen, t, v, ["n_in_blob"])["n_in_blob"].to_numpy(float) == 1
     seen = seen[alone]
     return {int(f): g[["x", "y", "z"]].to_numpy(float) for f, g in seen.groupby("frame")}
 
