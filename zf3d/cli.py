@@ -80,10 +80,11 @@ def cmd_check(a) -> None:
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import atomic_path
     from zf3d.io.video import view_sources
-    from zf3d.workflow import check_calibration
+    from zf3d.workflow import check_calibration, check_fuse3d_method
 
     exp = load_experiment(a.experiment)
     check_calibration(exp)
+    check_fuse3d_method(exp, a.fuse3d_method)
     sources = view_sources(exp)
     views = {}
     for v in exp.views:
@@ -400,14 +401,9 @@ def cmd_fuse3d(a) -> None:
     sources = None
     if params["method"] == "track3d":
         from zf3d.io.video import view_sources
+        from zf3d.workflow import check_fuse3d_method
 
-        no_video = [v for v in exp.views if exp.video(v) is None]
-        if no_video:
-            raise Zf3dError(
-                f"fuse3d.method track3d reads every view's video, and view(s) {no_video} of "
-                f"{exp.root / 'experiment.yaml'} have only detections; set fuse3d.method: "
-                "link in the workflow config (or --params)"
-            )
+        check_fuse3d_method(exp, params["method"])
         srcs = view_sources(exp)
         sources = [_view_source(exp, v, srcs[v]) for v in group.names]
     res = fuse(group, tracks, exp.fish, fps, params, sources, detect_params)
@@ -818,6 +814,11 @@ def build_parser() -> argparse.ArgumentParser:
         out=False,
     )  # fmt: skip
     p.add_argument("--out", help="write what was found to this YAML file")
+    p.add_argument(
+        "--fuse3d-method",
+        choices=["link", "track3d"],
+        help="the 3D method the workflow will run (track3d needs every view's video)",
+    )
 
     for name, func, help_ in [
         (

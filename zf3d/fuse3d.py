@@ -950,7 +950,7 @@ def body_lengths(
         block["b"] //= block_frames
         med = pd.Series(length[rows]).groupby([block["id"], block["b"]]).transform("median")
         spread = float(np.median(np.abs(length[rows] - med)) / np.median(length[rows]))
-        log.info(
+        log.debug(
             "body length in view %s: median %.1f mm, spread %.3f",
             v,
             np.median(length[rows]),
@@ -1111,6 +1111,12 @@ def relink(
     df = linked.assign(n_in_blob=np.where(alone, 1, group), coasting=False)
     if cameras is not None:
         lengths, view = body_lengths(cameras, linked, tracks, fps)
+        log.info(
+            "relink: body lengths %s",
+            "of no view (none steady enough)"
+            if view is None
+            else f"from view {view}, median {np.nanmedian(lengths):.1f} mm",
+        )
         if view is not None:
             df["major"] = lengths
             # A run alone without a single length (median 8 frames: alone in one view

@@ -161,6 +161,26 @@ def check_calibration(exp: Experiment) -> None:
         )
 
 
+def check_fuse3d_method(exp: Experiment, method: str | None) -> None:
+    """``fuse3d.method: track3d`` reads every view's video: a stereo experiment with a
+    view of detections only cannot use it.
+
+    Raises
+    ------
+    Zf3dError
+        Naming the views with detections only and the setting to change.
+    """
+    if method != "track3d" or not exp.stereo:
+        return
+    no_video = [v for v in exp.views if exp.video(v) is None]
+    if no_video:
+        raise Zf3dError(
+            f"fuse3d.method track3d reads every view's video, and view(s) {no_video} of "
+            f"{exp.root / 'experiment.yaml'} have only detections; set fuse3d.method: link "
+            "in the workflow config (or --params)"
+        )
+
+
 def targets(config: dict) -> dict[str, Target | Unloadable]:
     """Output folder -> :class:`Target` (or :class:`Unloadable`) for every experiment of the
     workflow config.
@@ -189,6 +209,7 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
         try:
             exp = load_experiment(root)
             check_calibration(exp)
+            check_fuse3d_method(exp, config.get("fuse3d", {}).get("method"))
             overlap = int(t2d.get("chunk_overlap", Target.chunk_overlap))
             tgts[out] = Target(exp, out, overlay, chunk_frames, overlap)
         except Zf3dError as err:

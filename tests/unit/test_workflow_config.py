@@ -62,6 +62,24 @@ def test_an_experiment_that_cannot_run_is_one_failing_check_job(tmp_path):
         assert tgt.files() == [f"res/{name}/check.yaml"]
 
 
+def test_track3d_on_views_of_detections_only_fails_at_planning(tmp_path, capsys):
+    # a 3D-ZeF-like experiment: two views, detections only, no videos
+    root = _exp(tmp_path / "exps" / "zef")
+    cfg = {"experiments": str(tmp_path / "exps"), "results": "res"}
+    assert isinstance(targets({**cfg, "fuse3d": {"method": "link"}})["res/zef"], Target)
+    tgt = targets({**cfg, "fuse3d": {"method": "track3d"}})["res/zef"]
+    assert isinstance(tgt, Unloadable), tgt
+    assert "['top', 'front']" in tgt.error and "fuse3d.method: link" in tgt.error
+    # its check job (the rule passes the method) fails with that line; with link it passes
+    out = tmp_path / "check.yaml"
+    code = cli.main(["check", str(root), "--fuse3d-method", "track3d", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0 and len(err) == 1 and "have only detections" in err[0], err
+    assert not out.exists()
+    assert cli.main(["check", str(root), "--fuse3d-method", "link", "--out", str(out)]) == 0
+    assert out.is_file()
+
+
 def test_json_arg_is_stable():
     assert json_arg({"b": 1, "a": [1, 2]}) == '{"a":[1,2],"b":1}'
     assert json.loads(json_arg({"x": 1.5})) == {"x": 1.5}

@@ -5,9 +5,10 @@ rule check:
         "{out}/check.yaml",
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        method=config["fuse3d"]["method"],
     log:
         "{out}/logs/check.log",
     conda:
         "../envs/zf3d.yaml"
     shell:
-        "zf3d check {params.exp:q} --out {output:q} --log {log:q}"
+        "zf3d check {params.exp:q} --fuse3d-method {params.method} --out {output:q} --log {log:q}"
