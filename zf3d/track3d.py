@@ -554,6 +554,8 @@ def body_sizes(
     if view is None:  # too short or too still a recording: the plain scale at the fish's depth
         lengths, view = _depth_scaled_lengths(group, fused, tracks2d)
         log.warning("track3d: body lengths from view %s's ellipses at the fish's depth", view)
+    else:
+        log.info("track3d: body lengths from view %s", view)
     per_id = pd.Series(lengths).groupby(fused["id"].to_numpy()).median()
     length = per_id.reindex(range(n_fish)).to_numpy(float)
     length = np.where(np.isfinite(length), length, np.nanmedian(length))
