@@ -432,3 +432,104 @@ def point_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = np.empty((flat.shape[0], 2)), np.empty((flat.shape[0], 2))
     _point_boxes(flat, lo, hi)
     return lo.reshape(*lead, 2), hi.reshape(*lead, 2)
+
+
+@_jit
+def _shared_coverage(lab, pts, member, cx, cy, cos, sin, sa, sb, share, own):
+    n, n_part, m = lab.shape
+    val, mine = np.empty(m), np.empty(m)
+    near = np.empty(cx.shape[0], dtype=np.int64)
+    for i in range(n):
+        skip = member[i]
+        for p in range(n_part):
+            # the ellipses near the particle's points' bounding box: the others contain none
+            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+            for j in range(m):
+                x, y = np.float64(pts[i, p, j, 0]), np.float64(pts[i, p, j, 1])
+                x0, x1 = min(x0, x), max(x1, x)
+                y0, y1 = min(y0, y), max(y1, y)
+            n_near = 0
+            for e in range(cx.shape[0]):
+                gx = max(x0 - cx[e], cx[e] - x1, 0.0)
+                gy = max(y0 - cy[e], cy[e] - y1, 0.0)
+                reach = max(sa[e], sb[e]) + 1.0
+                if e != skip and gx * gx + gy * gy <= reach * reach:
+                    near[n_near] = e
+                    n_near += 1
+            for j in range(m):
+                if lab[i, p, j] <= 0:
+                    val[j] = 0.0
+                    mine[j] = 0.0
+                    continue
+                x, y = np.float64(pts[i, p, j, 0]), np.float64(pts[i, p, j, 1])
+                k = 0
+                for t in range(n_near):
+                    e = near[t]
+                    # the arithmetic of _cover
+                    dx = x - cx[e]
+                    dy = y - cy[e]
+                    u = (dx * cos[e] + dy * sin[e]) / sa[e]
+                    v = (dx * -sin[e] + dy * cos[e]) / sb[e]
+                    if u * u + v * v <= 1.0:
+                        k += 1
+                val[j] = 1.0 / (1.0 + np.float64(k))
+                mine[j] = 1.0 if k == 0 else 0.0
+            share[i, p] = _block_sum(val, m) / m
+            own[i, p] = _block_sum(mine, m) / m
+    return share, own
+
+
+def shared_coverage(
+    point_labels: np.ndarray,
+    pts: np.ndarray,
+    member: np.ndarray,
+    centres: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    half_major: np.ndarray,
+    half_minor: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each particle's share of its points on foreground, a point that ``k`` other fish's
+    ellipses contain counting ``1 / (1 + k)`` (the inner step of
+    :func:`zf3d.track3d.coverage`), and the share that no other ellipse contains.
+
+    Parameters
+    ----------
+    point_labels : ndarray, shape (n, P, m), int32
+        Labels under the particles' sample points (:func:`ellipse_labels`; 0 = background).
+    pts : ndarray, shape (n, P, m, 2), float32
+        The sample points, px.
+    member : ndarray, shape (n,), int
+        Which of the ellipses is fish ``i``'s own (not counted for it); -1 for none.
+    centres : ndarray, shape (J, 2)
+        The ellipses that can cover a point, px.
+    cos, sin, half_major, half_minor : ndarray, shape (J,)
+        Their axis directions and half axes (px, > 0; ``cos**2 + sin**2 == 1``: an
+        ellipse farther from a particle's points' bounding box than its larger half
+        axis + 1 px is not tested).
+
+    Returns
+    -------
+    share, own : ndarray, shape (n, P), float64
+        Equal bit for bit to the numpy means over the points.
+    """
+    n, n_part, m = point_labels.shape
+    if m > PAIRWISE_BLOCK:
+        raise Zf3dError(
+            f"shared_coverage: {m} sample points per ellipse; at most {PAIRWISE_BLOCK} "
+            "(the block numpy sums in one piece)"
+        )
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    return _shared_coverage(
+        np.ascontiguousarray(point_labels, dtype=np.int32),
+        np.ascontiguousarray(pts, dtype=np.float32),
+        np.ascontiguousarray(member, dtype=np.int64),
+        np.ascontiguousarray(c[:, 0]),
+        np.ascontiguousarray(c[:, 1]),
+        np.ascontiguousarray(cos, dtype=np.float64),
+        np.ascontiguousarray(sin, dtype=np.float64),
+        np.ascontiguousarray(half_major, dtype=np.float64),
+        np.ascontiguousarray(half_minor, dtype=np.float64),
+        np.empty((n, n_part)),
+        np.empty((n, n_part)),
+    )

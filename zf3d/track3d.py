@@ -30,7 +30,7 @@ from scipy.optimize import linear_sum_assignment
 from zf3d.camera import CameraGroup, closest_point_to_rays
 from zf3d.errors import Zf3dError
 from zf3d.io.tables import COV_COLUMNS, covariance_columns
-from zf3d.kernels import ellipse_cover_counts, ellipse_labels
+from zf3d.kernels import ellipse_labels, shared_coverage
 from zf3d.threads import prefetch
 from zf3d.track2d import systematic_resample, unit_disc_points
 
@@ -105,7 +105,8 @@ def coverage(
     minor: np.ndarray,
     angle: np.ndarray,
     unit: np.ndarray,
-    others: list,
+    ellipses: tuple,
+    member: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each particle's share of its ellipse on foreground (eq. 8), shared points discounted.
 
@@ -117,10 +118,12 @@ def coverage(
         As returned by :func:`body_ellipses`.
     unit : ndarray, shape (m, 2)
         Sample points in the unit disc.
-    others : list of tuple
-        Per fish, the other fish's predicted ellipses ``(centres (J, 2) px, cos (J,),
-        sin (J,), half_major (J,), half_minor (J,))``; a foreground point that ``k`` of
-        them contain counts ``1 / (1 + k)``.
+    ellipses : tuple of ndarray
+        The fish's predicted ellipses ``(centres (J, 2) px, cos (J,), sin (J,),
+        half_major (J,), half_minor (J,))``; a foreground point that ``k`` of them
+        (other than the fish's own) contain counts ``1 / (1 + k)``.
+    member : ndarray, shape (n,), int
+        Which of ``ellipses`` is fish ``i``'s own; -1 for none.
 
     Returns
     -------
@@ -130,20 +133,7 @@ def coverage(
         The share on foreground that no other fish's ellipse contains.
     """
     lab, pts = ellipse_labels(centre, major, minor, angle, unit, labels, points=True)
-    fg = (lab > 0).astype(np.float64)
-    n, P, m = lab.shape
-    weight = np.ones_like(fg)
-    for i in range(n):
-        c, co, si, ha, hb = others[i]
-        on = fg[i] > 0
-        if not len(c) or not on.any():
-            continue
-        q = pts[i][on]
-        k = ellipse_cover_counts(q[:, 0], q[:, 1], c, co, si, ha, hb)
-        wi = np.ones((P, m))
-        wi[on] = 1.0 / (1.0 + k)
-        weight[i] = wi
-    return (fg * weight).mean(axis=2), (fg * (weight == 1.0)).mean(axis=2)
+    return shared_coverage(lab, pts, member, *ellipses)
 
 
 class ParticleFilter3D:
@@ -255,17 +245,16 @@ class ParticleFilter3D:
         pred = self.pos.mean(axis=1)
         for cam, lab in zip(self.group.cameras, labels, strict=True):
             c, major, minor, angle = body_ellipses(cam, self.pos, self.hd, self.length, self.width)
-            pc, pmaj, pmin, pang = self._fish_ellipses(cam, np.arange(n), pred)
+            idx = np.flatnonzero(self.on)  # the fish seen cover foreground
+            pc, pmaj, pmin, pang = self._fish_ellipses(cam, idx, pred)
             th = np.radians(pang[:, 0])
-            others = []
-            for i in range(n):
-                o = (np.arange(n) != i) & self.on
-                others.append(
-                    (pc[o, 0], np.cos(th[o]), np.sin(th[o]), 0.5 * pmaj[o], 0.5 * pmin[o])
-                )
+            ellipses = (pc[:, 0], np.cos(th), np.sin(th), 0.5 * pmaj, 0.5 * pmin)
+            member = np.full(n, -1)
+            member[idx] = np.arange(idx.size)
             share, own = coverage(
-                np.ascontiguousarray(lab, dtype=np.int32), c, major, minor, angle, self.unit, others
-            )
+                np.ascontiguousarray(lab, dtype=np.int32),
+                c, major, minor, angle, self.unit, ellipses, member,
+            )  # fmt: skip
             lik *= share + _FLOOR
             shares.append(share)
             owns.append(own)

@@ -13,6 +13,7 @@ from zf3d.kernels import (
     label_counts,
     label_fractions,
     point_boxes,
+    shared_coverage,
 )
 from zf3d.track2d import ellipse_cover, ellipse_points, lookup_labels, unit_disc_points
 
@@ -175,3 +176,37 @@ def test_label_fractions_equal_the_mean_of_matches():
     ref = (pl == label[:, None, None]).mean(axis=-1)
     ref[1] = 0.0  # no blob: weight 0 (not the share of background points)
     np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_shared_coverage_equals_the_numpy_means(seed):
+    # five fish close together, 64 particles each, over one label image of three blobs
+    rng = np.random.default_rng(seed)
+    n, P = 5, 64
+    unit = unit_disc_points(48)
+    labels = np.zeros((120, 160), np.int32)
+    labels[20:60, 20:90], labels[70:110, 60:140], labels[30:50, 100:150] = 1, 2, 3
+    pos = rng.uniform([40, 30], [100, 80], (n, 1, 2)) + rng.normal(0, 5, (n, P, 2))
+    major, minor = rng.uniform(20, 50, n), rng.uniform(5, 12, n)
+    angle = rng.uniform(-180, 180, (n, P))
+    lab, pts = ellipse_labels(pos, major, minor, angle, unit, labels, points=True)
+    # the fish's predicted ellipses; fish 3 is not among them (not yet seen)
+    idx = np.array([0, 1, 2, 4])
+    centres, th = pos[idx, 0], np.radians(angle[idx, 0])
+    ell = (centres, np.cos(th), np.sin(th), 0.5 * major[idx], 0.5 * minor[idx])
+    member = np.array([0, 1, 2, -1, 3])
+    share, own = shared_coverage(lab, pts, member, *ell)
+    # the numpy formula: a point on foreground that k others contain counts 1 / (1 + k)
+    fg = (lab > 0).astype(np.float64)
+    weight = np.ones_like(fg)
+    for i in range(n):
+        o = np.arange(len(idx)) != member[i]
+        q = pts[i][fg[i] > 0]
+        c, co, si, ha, hb = (a[o] for a in ell)
+        k = ellipse_cover_counts(q[:, 0], q[:, 1], c, co, si, ha, hb)
+        weight[i][fg[i] > 0] = 1.0 / (1.0 + k)
+    np.testing.assert_array_equal(share, (fg * weight).mean(axis=2))
+    np.testing.assert_array_equal(own, (fg * (weight == 1.0)).mean(axis=2))
+    assert 0 < (weight < 1).mean() < 0.5 and (own < share).any()  # the set has shared points
+    with pytest.raises(Zf3dError, match="at most 128"):
+        shared_coverage(np.zeros((1, 1, 200), np.int32), np.zeros((1, 1, 200, 2)), [-1], *ell)

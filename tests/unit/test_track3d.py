@@ -57,8 +57,9 @@ def test_coverage_against_a_pixel_count():
     lab = _labels_with([(200.0, 150.0, 50.0, 8.0, 30.0)])
     centre = np.array([[[200.0, 150.0], [200.0, 154.0], [260.0, 150.0]]])
     angle = np.array([[30.0, 30.0, 30.0]])
-    none = [(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))]
-    share, own = coverage(lab, centre, np.array([50.0]), np.array([8.0]), angle, unit, none)
+    none = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+    alone = np.array([-1])
+    share, own = coverage(lab, centre, np.array([50.0]), np.array([8.0]), angle, unit, none, alone)
     # brute force: the same sample points, rounded to pixels, looked up one by one
     th = np.radians(30.0)
     rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
@@ -70,9 +71,14 @@ def test_coverage_against_a_pixel_count():
     assert share[0, 0] > 0.95 and share[0, 2] == 0.0
     np.testing.assert_array_equal(share, own)  # no other fish: nothing is shared
     # another fish's ellipse on the same pixels: each point counts half, none is its own
-    other = [(np.array([[200.0, 150.0]]), [np.cos(th)], [np.sin(th)], [25.0], [4.0])]
+    other = (np.array([[200.0, 150.0]]), [np.cos(th)], [np.sin(th)], [25.0], [4.0])
     share2, own2 = coverage(lab, centre[:, :1], np.array([50.0]), np.array([8.0]), angle[:, :1],
-                            unit, other)  # fmt: skip
+                            unit, other, alone)  # fmt: skip
+    # ... unless that ellipse is the fish's own
+    share3, own3 = coverage(lab, centre[:, :1], np.array([50.0]), np.array([8.0]), angle[:, :1],
+                            unit, other, np.array([0]))  # fmt: skip
+    np.testing.assert_array_equal(share3, share[:, :1])
+    np.testing.assert_array_equal(own3, share[:, :1])
     assert share2[0, 0] == pytest.approx(0.5 * share[0, 0], abs=0.03)
     assert own2[0, 0] < 0.05
 
