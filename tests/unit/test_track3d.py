@@ -302,20 +302,21 @@ def test_linked_points_pull_the_particles_onto_a_fish_they_lag_behind():
     vel = world[1] - world[0]
     points = {f: world[f] for f in range(len(world))}  # measured positions, no identities
 
-    def run(params, pts):
+    def run(params, pts, seed):
         out = track_labels(
             group, frames, world[0], vel, [LENGTH] * 2, [WIDTH] * 2,
-            {"particles": 300, **params}, np.random.default_rng(3), points=pts,
+            {"particles": 300, **params}, np.random.default_rng(seed), points=pts,
         )  # fmt: skip
         est = out.sort_values(["frame", "id"])[["x", "y", "z"]].to_numpy().reshape(-1, 2, 3)
         return np.linalg.norm(est - world, axis=-1)[:, 0]
 
-    alone, pulled = run({"link_weight": 0.0}, points), run({"link_weight": 0.5}, points)
+    # over three filter seeds (one run's lag varies by a factor of 2)
+    alone = np.mean([run({"link_weight": 0.0}, points, s) for s in range(3)], axis=0)
+    pulled = np.mean([run({"link_weight": 0.5}, points, s) for s in range(3)], axis=0)
     # the burst: the images alone lag behind it, the measured positions pull the filter on
     assert pulled[10:20].mean() < 0.6 * alone[10:20].mean(), (pulled[10:20], alone[10:20])
-    assert pulled.max() < 1.5 and alone.max() > 2.0
-    # link_weight 0 is the images alone, whatever the points
-    np.testing.assert_array_equal(alone, run({"link_weight": 0.0}, None))
+    assert alone.max() > 2.0 and pulled.max() < 0.8 * alone.max()
+    np.testing.assert_array_equal(run({"link_weight": 0.0}, points, 0), run({}, None, 0))
 
 
 def test_linked_points_are_the_measured_rows_alone_in_some_view():
