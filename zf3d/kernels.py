@@ -240,19 +240,20 @@ def ellipse_cover_counts(
     -------
     ndarray, shape (q,), int64
     """
-    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
-    f8 = np.float64
     return _ellipse_cover(
         np.ascontiguousarray(x),
         np.ascontiguousarray(y),
-        np.ascontiguousarray(c[:, 0]),
-        np.ascontiguousarray(c[:, 1]),
-        np.asarray(cos, dtype=f8),
-        np.asarray(sin, dtype=f8),
-        np.asarray(half_major, dtype=f8),
-        np.asarray(half_minor, dtype=f8),
+        *_ellipse_args(centres, cos, sin, half_major, half_minor),
         np.empty(np.shape(x), dtype=np.int64),
     )
+
+
+def _ellipse_args(centres, cos, sin, half_major, half_minor) -> tuple[np.ndarray, ...]:
+    """Ellipses as the kernels take them: ``cx, cy, cos, sin, half_major, half_minor``,
+    each (J,) contiguous float64."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    rest = (np.ascontiguousarray(a, dtype=np.float64) for a in (cos, sin, half_major, half_minor))
+    return (np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]), *rest)
 
 
 # numpy sums up to this many values in one unrolled block (PW_BLOCKSIZE, loops_utils.h)
@@ -373,7 +374,6 @@ def joint_means(
             f"joint_means: {on_blob.shape[-1]} sample points per ellipse; at most "
             f"{PAIRWISE_BLOCK} (the block numpy sums in one piece)"
         )
-    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     pts = np.ascontiguousarray(pts, dtype=np.float32)
     lo, hi = point_boxes(pts) if box is None else box
     if np.shape(lo) != (pts.shape[0], 2) or np.shape(hi) != (pts.shape[0], 2):
@@ -384,12 +384,7 @@ def joint_means(
     return _joint_means(
         pts,
         np.ascontiguousarray(on_blob, dtype=np.bool_),
-        np.ascontiguousarray(c[:, 0]),
-        np.ascontiguousarray(c[:, 1]),
-        np.asarray(cos, dtype=np.float64),
-        np.asarray(sin, dtype=np.float64),
-        np.asarray(half_major, dtype=np.float64),
-        np.asarray(half_minor, dtype=np.float64),
+        *_ellipse_args(centres, cos, sin, half_major, half_minor),
         int(skip),
         np.asarray(powers, dtype=np.float64),
         float(outside),
@@ -519,17 +514,11 @@ def shared_coverage(
             f"shared_coverage: {m} sample points per ellipse; at most {PAIRWISE_BLOCK} "
             "(the block numpy sums in one piece)"
         )
-    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     return _shared_coverage(
         np.ascontiguousarray(point_labels, dtype=np.int32),
         np.ascontiguousarray(pts, dtype=np.float32),
         np.ascontiguousarray(member, dtype=np.int64),
-        np.ascontiguousarray(c[:, 0]),
-        np.ascontiguousarray(c[:, 1]),
-        np.ascontiguousarray(cos, dtype=np.float64),
-        np.ascontiguousarray(sin, dtype=np.float64),
-        np.ascontiguousarray(half_major, dtype=np.float64),
-        np.ascontiguousarray(half_minor, dtype=np.float64),
+        *_ellipse_args(centres, cos, sin, half_major, half_minor),
         np.empty((n, n_part)),
         np.empty((n, n_part)),
     )
