@@ -1566,7 +1566,7 @@ def _run(
 
 
 def check_fish_count(fish_sized: np.ndarray, n_fish: int, min_frames: int = 10) -> None:
-    """Refuse a video that shows more fish than declared.
+    """Refuse a video that shows more fish than declared; warn if it never shows as many.
 
     Identities are never created beyond ``n_fish``, so with too few declared the surplus fish
     are silently left out, or take identities from the declared ones at every crossing.
@@ -1603,6 +1603,19 @@ def check_fish_count(fish_sized: np.ndarray, n_fish: int, min_frames: int = 10) 
             f"{median} fish-sized blobs in the median frame ({100 * frac:.0f} % of "
             f"{fish_sized.size} frames show more than {n_fish}), but experiment.yaml says "
             f"fish: {n_fish}; set fish: {median} there if the video holds {median} fish"
+        )
+    most = int(fish_sized.max())
+    if most < n_fish:
+        # not an error: fish that never all swim apart, or hide, are possible
+        log.warning(
+            "at most %d fish-sized blobs in any of %d frames, fewer than fish: %d of "
+            "experiment.yaml: %d identities never had a fish of their own and follow others "
+            "or noise; set fish: %d there unless some fish stay merged or hidden all along",
+            most,
+            fish_sized.size,
+            n_fish,
+            n_fish - most,
+            most,
         )
 
 

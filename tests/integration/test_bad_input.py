@@ -104,6 +104,17 @@ def other_fps(exp):
     _yaml(exp, "fps: 30.0\n", "")
 
 
+def dotted_view_name(exp):
+    (exp / "videos" / "top.mp4").rename(exp / "videos" / "top.v2.mp4")
+    _yaml(exp, "views:\n- top\n", "")  # the views named by the files
+
+
+def broken_link(exp):
+    # a link to a recording on a drive that is not mounted
+    (exp / "videos" / "top.mp4").unlink()
+    (exp / "videos" / "top.mp4").symlink_to(exp / "elsewhere" / "top.mp4")
+
+
 def no_calibration(exp):
     shutil.rmtree(exp / "calib")
 
@@ -177,6 +188,12 @@ CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
         "mono", more_fish_than_declared, "track2d", ["videos/top.mp4", "fish: 1", "set fish: 3"]
     ),
     "all-black video": ("mono", all_black, "track2d", ["videos/top.mp4", "blank"]),
+    "a dot in a view name": (
+        "mono", dotted_view_name, "check", ["videos/top.v2.mp4", "'top.v2'", "top_v2.mp4"]
+    ),
+    "broken symbolic link": (
+        "mono", broken_link, "check", ["videos/top.mp4", "elsewhere/top.mp4", "does not exist"]
+    ),
     "NaN in detections": ("mono", nan_detection, "track2d", ["detections/top.csv", "NaN"]),
     "detection outside the image": (
         "mono", detection_outside_image, "track2d", ["detections/top.csv", "5000"]
@@ -238,7 +255,9 @@ def test_keep_going_finishes_the_other_experiments(bases, tmp_path):
     root = tmp_path / "exps"
     root.mkdir()
     shutil.copytree(bases["mono"], root / "good")
-    for name in ("unknown key", "stereo without calibration", "all-black video", "truncated video"):
+    bad = ("unknown key", "stereo without calibration", "all-black video", "truncated video",
+           "a dot in a view name")  # fmt: skip
+    for name in bad:
         base, breaker, *_ = CASES[name]
         exp = root / name.replace(" ", "_")
         shutil.copytree(bases[base], exp)
@@ -256,6 +275,7 @@ def test_keep_going_finishes_the_other_experiments(bases, tmp_path):
         ("stereo_without_calibration", "no board images for view(s) top, front"),
         ("all-black_video", "blank video"),
         ("truncated_video", "re-encode it"),
+        ("a_dot_in_a_view_name", "may only hold letters, digits"),
     ]:
         out = results / name
         assert not (out / "report.html").exists() and not (out / "tracks2d" / "top.csv").exists()

@@ -17,6 +17,7 @@ from zf3d.track2d import (
     assign_blobs,
     blob_scores,
     blob_xy,
+    check_fish_count,
     detection_observations,
     ellipse_cover,
     ellipse_points,
@@ -754,3 +755,16 @@ def test_single_fish_from_frames_where_every_fish_is_alone():
     # too few fish declared: the most blobs, not the declared count, give the single fish
     assert single_fish(frames, 1)["area"] == 205.0
     assert single_fish([blobs([]), blobs([])], 3) is None
+
+
+def test_fish_count_more_fish_is_an_error_fewer_a_warning(caplog):
+    # 8 fish: merges make fewer blobs, never more
+    seen = np.r_[np.full(40, 8), np.full(60, 6), [9]]
+    check_fish_count(seen, 8)
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+    with pytest.raises(Zf3dError, match="set fish: 6 there"):
+        check_fish_count(seen, 5)
+    # declared 12, never more than 9 apart: a warning that names the count to set
+    check_fish_count(seen, 12)
+    (w,) = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert "at most 9 fish-sized blobs" in w and "set fish: 9" in w and "3 identities" in w

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from importlib import resources
@@ -25,6 +26,8 @@ import yaml
 from zf3d.errors import Zf3dError
 
 VIDEO_EXTS = (".mp4", ".avi", ".mkv", ".mov")
+# as the views of experiment.schema.yaml: view names become file and rule names
+VIEW_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".pgm", ".tif", ".tiff", ".bmp")
 BOARDS_DIR = Path(__file__).resolve().parents[2] / "calib" / "boards"
 
@@ -198,6 +201,7 @@ class Experiment:
             return folder
         for ext in VIDEO_EXTS:
             for cand in (vdir / f"{view}{ext}", vdir / f"{view}{ext.upper()}"):
+                _check_link(cand)
                 if cand.is_file():
                     return cand
         return None
@@ -318,9 +322,18 @@ def load_experiment(path: str | Path) -> Experiment:
         for sub in ("videos", "detections"):
             d = root / sub
             if d.is_dir():
-                for p in d.iterdir():
+                for p in sorted(d.iterdir()):
+                    if p.suffix.lower() in (*VIDEO_EXTS, ".csv"):
+                        _check_link(p)
                     if p.is_dir() or p.suffix.lower() in (*VIDEO_EXTS, ".csv"):
-                        found.add(p.stem if p.is_file() else p.name)
+                        name = p.stem if p.is_file() else p.name
+                        if not VIEW_NAME.match(name):
+                            raise Zf3dError(
+                                f"{p}: the view name {name!r} (the file name without its "
+                                "extension) may only hold letters, digits, _ and -; rename "
+                                f"it, e.g. to {re.sub(r'[^A-Za-z0-9_-]+', '_', name)}{p.suffix}"
+                            )
+                        found.add(name)
         views = sorted(found)
         if not views:
             raise Zf3dError(
@@ -348,6 +361,15 @@ def load_experiment(path: str | Path) -> Experiment:
                 f"(or .avi/.mkv/.mov), a folder videos/{v}/ of images, or detections/{v}.csv"
             )
     return exp
+
+
+def _check_link(path: Path) -> None:
+    """A symbolic link whose target is missing is an error that names both."""
+    if path.is_symlink() and not path.exists():
+        raise Zf3dError(
+            f"{path}: a symbolic link to {os.readlink(path)}, which does not exist; fix the "
+            "link (or copy the recording there)"
+        )
 
 
 def find_experiments(spec: str | list[str]) -> list[Path]:
