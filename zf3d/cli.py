@@ -92,6 +92,7 @@ def cmd_check(a) -> None:
             views[v] = {"detections": str(exp.detections(v))}
             continue
         src = sources[v]
+        src.check_end()
         views[v] = {"video": str(src.path), "frames": src.n_frames, "first_frame": src.offset,
                     "fps": src.fps, "size_px": list(src.size)}  # fmt: skip
         arena = _arena(exp, v, src)  # a bad polygon, or no round wall for "auto": an error

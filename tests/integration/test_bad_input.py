@@ -167,6 +167,9 @@ def detection_outside_image(exp):
 CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
     "truncated video": ("mono", truncated, "track2d", ["videos/top.mp4", "re-encode"]),
     "truncated AVI": ("mono", truncated_avi, "track2d", ["videos/top.avi", "of the 60 frames"]),
+    "truncated AVI at check": (
+        "mono", truncated_avi, "check", ["videos/top.avi", "frame 57 of the 60 frames"]
+    ),
     "zero-byte video": ("mono", zero_byte, "track2d", ["videos/top.mp4", "0 bytes"]),
     "not a video": ("mono", not_a_video, "track2d", ["videos/top.mp4", "not a video"]),
     "views of different length": (

@@ -243,6 +243,36 @@ class FrameSource:
             "OUT.mp4, which keeps the frames that decode"
         )
 
+    def check_end(self) -> None:
+        """Decode a frame near the end the header lists: a truncated file fails here (for
+        ``zf3d check``) instead of after the whole video is tracked.
+
+        Where the video cannot seek there, nothing is checked (tracking still finds it).
+
+        Raises
+        ------
+        Zf3dError
+            The frame the seek reached does not decode.
+        """
+        n = self._header_frames
+        if self._files is not None or n is None:
+            return
+        target = max(0, n - 1 - int(max(HEADER_SLACK, HEADER_SLACK_FRACTION * n)))
+        with _quiet_opencv():
+            cap = cv2.VideoCapture(str(self.path))
+            try:
+                if not cap.set(cv2.CAP_PROP_POS_FRAMES, target):
+                    return
+                ok, _ = cap.read()
+            finally:
+                cap.release()
+        if not ok:
+            raise Zf3dError(
+                f"{self.path}: frame {target} of the {n} frames its header lists does not "
+                "decode (truncated or damaged); copy it again, or re-encode it, e.g. ffmpeg "
+                "-i IN -c:v libx264 OUT.mp4, which keeps the frames that decode"
+            )
+
     def sample(self, n: int) -> np.ndarray:
         """``n`` frames evenly spaced over the source, shape (n, height, width) uint8.
 
