@@ -569,6 +569,7 @@ def cmd_evaluate_experiment(a) -> None:
         res = read_table(out / "tracks3d.csv", ["frame", "id", "x", "y", "z"])
         gt = read_table(exp.gt_dir / "tracks3d.csv", ["frame", "id", "x", "y", "z"])
         report["3d"] = evaluate(res, gt, float(p.get("threshold_mm", 10.0)))
+        report["3d"]["threshold_unit"] = "mm"
         log.info(
             "3D (threshold %.1f mm):\n%s", report["3d"]["threshold"], format_table(report["3d"])
         )
@@ -577,6 +578,7 @@ def cmd_evaluate_experiment(a) -> None:
             res = read_table(out / "tracks2d" / f"{v}.csv", ["frame", "id", "x", "y"])
             gt = read_table(exp.gt_dir / "tracks2d" / f"{v}.csv", ["frame", "id", "x", "y"])
             report[v] = evaluate(res, gt, float(p.get("threshold_px", 5.0)))
+            report[v]["threshold_unit"] = "px"
             log.info(
                 "%s (threshold %.1f px):\n%s", v, report[v]["threshold"], format_table(report[v])
             )
@@ -802,13 +804,15 @@ def build_parser() -> argparse.ArgumentParser:
         out=False,
     )
     p.add_argument("out", help="experiment directory to create")
-    p.add_argument("--fish", type=int, default=5)
-    p.add_argument("--frames", type=int, default=600)
-    p.add_argument("--mono", action="store_true", help="top view only")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=512)
-    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--fish", type=int, default=5, help="number of fish (default 5)")
+    p.add_argument("--frames", type=int, default=600, help="video frames (default 600)")
+    p.add_argument("--mono", action="store_true", help="top view only (default: top and front)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="the one random seed: same seed, same files (0)"
+    )
+    p.add_argument("--width", type=int, default=640, help="image width, px (default 640)")
+    p.add_argument("--height", type=int, default=512, help="image height, px (default 512)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate, 1/s (default 30)")
 
     p = stage(
         "check", cmd_check, "check an experiment folder: its settings, videos and frames",

@@ -252,8 +252,14 @@ def build_report(
     if evaluation:
         parts.append("<h2>Evaluation against the ground truth</h2>")
         keys = ["mota", "motp", "rmse", "idf1", "num_switches", "num_false_positives", "num_misses"]
+        # the distance at which a track point matches a true one: mm in 3D, px in 2D
         rows = [
-            {"tracks": k, **{m: v.get(m) for m in keys}, "threshold": v.get("threshold")}
+            {
+                "tracks": k,
+                **{m: v.get(m) for m in keys},
+                "threshold": f"{v.get('threshold', float('nan')):g} "
+                + str(v.get("threshold_unit") or ("mm" if k == "3d" else "px")),
+            }
             for k, v in evaluation.items()
             if isinstance(v, dict)
         ]
@@ -272,7 +278,8 @@ def build_report(
             }
             for c, v in cams.items()
         ]
-        parts.append(_table(pd.DataFrame(rows)))
+        # one camera has no stereo error: no column of None
+        parts.append(_table(pd.DataFrame(rows).dropna(axis=1, how="all")))
         if calibration_png:
             parts.append(_img(calibration_png, "calibration QC"))
     else:
@@ -298,10 +305,12 @@ def build_report(
         )
         parts.append(_img(_png(decision_figure(decisions)), "identity decisions"))
         for v, d in decisions.items():
+            n_unsure = int((d["margin"] < MARGIN_UNSURE).sum())
             unsure = d[d["margin"] < MARGIN_UNSURE].sort_values("margin").head(MAX_LISTED)
+            listed = f" The {MAX_LISTED} least sure:" if n_unsure > MAX_LISTED else ""
             parts.append(
                 f"<p>{html.escape(v)}: {len(d)} decisions, {int((d['margin'] < 0).sum())} "
-                f"against the motion, {int((d['margin'] < MARGIN_UNSURE).sum())} unsure.</p>"
+                f"against the motion, {n_unsure} unsure.{listed}</p>"
             )
             if len(unsure):
                 parts.append(_table(unsure))

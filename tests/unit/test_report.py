@@ -55,6 +55,7 @@ def test_report_is_self_contained_with_every_section():
     assert "http://" not in text and "https://" not in text  # nothing fetched
     assert "top: 2 decisions" in text  # the two fish leaving the merge
     assert "stereo (3D, fuse3d method track3d)" in text  # which 3D stage made the tracks
+    assert "<td>10 mm</td>" in text  # the evaluation threshold with its unit
 
 
 def test_report_without_3d_calibration_or_crossings():
@@ -62,6 +63,10 @@ def test_report_without_3d_calibration_or_crossings():
     text = build_report("mono", 2, {"top": t2})
     assert "monocular (2D)" in text and "No crossings" in text and "No calibration" in text
     assert "Evaluation against the ground truth" not in text
+    # a single calibrated camera: its table has no empty stereo column
+    mono = {"cameras": {"top": {"rms_px": 0.2, "stereo_rms_px": None, "n_images": 12}}}
+    text = build_report("mono", 2, {"top": t2}, calibration=mono)
+    assert "rms_px" in text and "stereo_rms_px" not in text
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="chromium not installed")
