@@ -185,8 +185,13 @@ CASES: dict[str, tuple[str, Callable, str, list[str]]] = {
         "stereo", too_few_boards, "calibrate", ["calib/top", "add board images"]
     ),
     "unknown key": ("mono", unknown_key, "calibrate", ["experiment.yaml", "'fsh'", "allowed"]),
-    "wrong type": ("mono", wrong_type, "calibrate", ["experiment.yaml", "fish", "integer"]),
-    "negative fish count": ("mono", negative_fish, "calibrate", ["experiment.yaml", "-2"]),
+    "wrong type": (
+        "mono", wrong_type, "calibrate", ["experiment.yaml", "fish", "integer", "number of fish"]
+    ),
+    "negative fish count": (
+        "mono", negative_fish, "calibrate",
+        ["experiment.yaml", "-2", "set fish to an integer from 1"],
+    ),
     "more fish than declared": (
         "mono", more_fish_than_declared, "track2d", ["videos/top.mp4", "fish: 1", "set fish: 3"]
     ),

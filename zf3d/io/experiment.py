@@ -119,7 +119,30 @@ def validate(data: dict, schema_: dict, path: Path) -> None:
         if err.path:  # a required key of a nested mapping (e.g. world references)
             raise Zf3dError(f"{path}: {one_line(where, 100)}: {message}; add it")
         raise Zf3dError(f"{path}: {message}; add it (e.g. 'fish: 5')")
-    raise Zf3dError(f"{path}: {one_line(where, 100)}: {message}")
+    # a wrong value: say what the key is for, so the fix is in the line
+    what = err.schema.get("description") if isinstance(err.schema, dict) else None
+    fix = ""
+    if what and err.path:
+        what = one_line(what, 120).rstrip(".")
+        fix = f"; set {err.path[-1]} to {_expected(err)}: {what[:1].lower()}{what[1:]}"
+    raise Zf3dError(f"{path}: {one_line(where, 100)}: {message}{fix}")
+
+
+def _expected(err) -> str:
+    """What a value that failed ``err`` should be, in words (for the fix of a message)."""
+    sch = err.schema
+    kind = {"integer": "an integer", "number": "a number", "string": "a string",
+            "boolean": "true or false", "array": "a list", "object": "a mapping"}  # fmt: skip
+    words = kind.get(sch["type"], "a value") if isinstance(sch.get("type"), str) else "a value"
+    lo = sch.get("minimum", sch.get("exclusiveMinimum"))
+    hi = sch.get("maximum", sch.get("exclusiveMaximum"))
+    if lo is not None and hi is not None:
+        words += f" from {lo} to {hi}"
+    elif lo is not None:
+        words += f" {'>' if 'exclusiveMinimum' in sch else '>='} {lo}"
+    if "enum" in sch:
+        words = "one of " + ", ".join(map(str, sch["enum"]))
+    return words
 
 
 def check_finite(data, path: Path, where: str = "") -> None:
