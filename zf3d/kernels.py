@@ -195,16 +195,20 @@ def _cover(x, y, cx, cy, cos, sin, sa, sb, skip):
     """Ellipses other than ``skip`` that contain the point (x, y)."""
     k = 0
     for e in range(cx.shape[0]):
-        if e == skip:
-            continue
-        dx = x - cx[e]
-        dy = y - cy[e]
-        # the order of track2d's former numpy: (dx c + dy s) / sa, (dx (-s) + dy c) / sb
-        u = (dx * cos[e] + dy * sin[e]) / sa[e]
-        v = (dx * -sin[e] + dy * cos[e]) / sb[e]
-        if u * u + v * v <= 1.0:
+        if e != skip and _inside(x, y, cx, cy, cos, sin, sa, sb, e):
             k += 1
     return k
+
+
+@_jit
+def _inside(x, y, cx, cy, cos, sin, sa, sb, e):
+    """Ellipse ``e`` contains the point (x, y)."""
+    dx = x - cx[e]
+    dy = y - cy[e]
+    # the order of track2d's former numpy: (dx c + dy s) / sa, (dx (-s) + dy c) / sb
+    u = (dx * cos[e] + dy * sin[e]) / sa[e]
+    v = (dx * -sin[e] + dy * cos[e]) / sb[e]
+    return u * u + v * v <= 1.0
 
 
 @_jit
@@ -459,13 +463,7 @@ def _shared_coverage(lab, pts, member, cx, cy, cos, sin, sa, sb, share, own):
                 x, y = np.float64(pts[i, p, j, 0]), np.float64(pts[i, p, j, 1])
                 k = 0
                 for t in range(n_near):
-                    e = near[t]
-                    # the arithmetic of _cover
-                    dx = x - cx[e]
-                    dy = y - cy[e]
-                    u = (dx * cos[e] + dy * sin[e]) / sa[e]
-                    v = (dx * -sin[e] + dy * cos[e]) / sb[e]
-                    if u * u + v * v <= 1.0:
+                    if _inside(x, y, cx, cy, cos, sin, sa, sb, near[t]):
                         k += 1
                 val[j] = 1.0 / (1.0 + np.float64(k))
                 mine[j] = 1.0 if k == 0 else 0.0
