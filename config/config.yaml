@@ -11,7 +11,7 @@ track2d:
   seed: 0
 
 fuse3d:
-  method: link  # or track3d: 3D particle filters over the videos (docs/benchmarks.md)
+  method: auto  # track3d (3D particle filters over the videos) where every view has a video, else link
   gate_mm: 5.0
   smoother:
     enabled: true

@@ -80,11 +80,12 @@ def cmd_check(a) -> None:
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import atomic_path
     from zf3d.io.video import view_sources
-    from zf3d.workflow import check_calibration, check_fuse3d_method
+    from zf3d.workflow import check_calibration, fuse3d_method
 
     exp = load_experiment(a.experiment)
     check_calibration(exp)
-    check_fuse3d_method(exp, a.fuse3d_method)
+    if exp.stereo:
+        fuse3d_method(exp, a.fuse3d_method)
     sources = view_sources(exp)
     views = {}
     for v in exp.views:
@@ -388,6 +389,7 @@ def cmd_fuse3d(a) -> None:
     from zf3d.io.experiment import load_experiment
     from zf3d.io.tables import TRACKS2D_COLUMNS, atomic_path, read_table, write_table
     from zf3d.io.video import FrameSource
+    from zf3d.workflow import fuse3d_method
 
     # the settings first: a typo fails before any data is read
     params = with_defaults(_params(a.params, "fuse3d"))
@@ -400,11 +402,9 @@ def cmd_fuse3d(a) -> None:
     tracks = {v: read_table(tdir / f"{v}.csv", TRACKS2D_COLUMNS) for v in exp.views}
     fps = _fps(exp, [FrameSource(exp.video(v)) for v in exp.views if exp.video(v)])
     sources = None
-    if params["method"] == "track3d":
+    if fuse3d_method(exp, params["method"]) == "track3d":
         from zf3d.io.video import view_sources
-        from zf3d.workflow import check_fuse3d_method
 
-        check_fuse3d_method(exp, params["method"])
         srcs = view_sources(exp)
         sources = [_view_source(exp, v, srcs[v]) for v in group.names]
     res = fuse(group, tracks, exp.fish, fps, params, sources, detect_params)
@@ -440,7 +440,7 @@ def cmd_fuse3d(a) -> None:
         "fps": fps,
         "fish": exp.fish,
         "views": exp.views,
-        "method": params["method"],
+        "method": res.attrs["method"],
         **({"smoother": res.attrs["smoother"]} if "smoother" in res.attrs else {}),
         # relative to the meta file: results stay byte-identical wherever they are written
         "calibration": os.path.relpath(calib_path, out),
@@ -821,8 +821,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write what was found to this YAML file")
     p.add_argument(
         "--fuse3d-method",
-        choices=["link", "track3d"],
-        help="the 3D method the workflow will run (track3d needs every view's video)",
+        choices=["auto", "link", "track3d"],
+        help="the 3D method the workflow will run (track3d needs every view's video; auto "
+        "runs track3d where every view has one, else link)",
     )
 
     for name, func, help_ in [

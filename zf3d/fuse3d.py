@@ -49,8 +49,10 @@ from zf3d.progress import progress
 
 log = logging.getLogger(__name__)
 
+METHODS = ("auto", "link", "track3d")
+
 DEFAULTS = {
-    "method": "link",
+    "method": "auto",
     "track3d": {},
     "gate_mm": 5.0,
     "link_gate_px": 30.0,
@@ -1163,8 +1165,9 @@ def fuse(
 ) -> pd.DataFrame:
     """2D tracks of every view to smoothed 3D tracks.
 
-    With ``method: track3d`` the linked tracks only start :func:`zf3d.track3d.track`'s
-    3D particle filters, which then follow the fish through the videos.
+    With ``method: track3d`` (``auto``'s choice where ``sources`` has every view) the linked
+    tracks only start :func:`zf3d.track3d.track`'s 3D particle filters, which then follow
+    the fish through the videos (:func:`resolve_method`).
 
     Parameters
     ----------
@@ -1199,13 +1202,7 @@ def fuse(
     missing = [v for v in group.names if v not in tracks]
     if missing:
         raise Zf3dError(f"fuse3d: no 2D tracks for view(s) {missing}")
-    if p["method"] not in ("link", "track3d"):
-        raise Zf3dError(f"fuse3d.method: {p['method']!r}; use link or track3d")
-    if p["method"] == "track3d" and (sources is None or len(sources) != len(group)):
-        raise Zf3dError(
-            "fuse3d.method track3d reads every view's video, and some have none; "
-            "use fuse3d.method: link"
-        )
+    method = resolve_method(p["method"], sources is not None and len(sources) == len(group))
     linked = link3d(group, tracks, n_fish, fps, p)
     linked, n_swaps = repair_pairings(group, linked, tracks, p)
     if n_swaps:
@@ -1214,7 +1211,7 @@ def fuse(
         cams = group if p["appearance"] else None
         linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams, fps)
     res = smooth_tracks(linked, fps, p)
-    if p["method"] == "track3d":
+    if method == "track3d":
         from zf3d import track3d
 
         linked = track3d.track(
@@ -1226,13 +1223,42 @@ def fuse(
     log.info(
         "fused %d views (%s): %d measured 3D points, %d 3D rows for %d ids%s",
         len(group),
-        p["method"],
+        method,
         len(linked),
         len(res),
         res["id"].nunique(),
         f", median reprojection {reproj.median():.2f} px" if len(reproj) else "",
     )
+    res.attrs["method"] = method
     return res
+
+
+def resolve_method(method: str, videos: bool) -> str:
+    """The 3D method that runs: ``auto`` is ``track3d`` where every view has a video and
+    ``link`` where some view has detections only.
+
+    Parameters
+    ----------
+    method : str
+        ``fuse3d.method``: auto, link or track3d.
+    videos : bool
+        Whether every view has a video.
+
+    Raises
+    ------
+    Zf3dError
+        For an unknown method, or ``track3d`` without every view's video.
+    """
+    if method not in METHODS:
+        raise Zf3dError(f"fuse3d.method: {method!r}; use one of {', '.join(METHODS)}")
+    if method == "auto":
+        return "track3d" if videos else "link"
+    if method == "track3d" and not videos:
+        raise Zf3dError(
+            "fuse3d.method track3d reads every view's video, and some have none; "
+            "use fuse3d.method: link (or auto)"
+        )
+    return method
 
 
 def smooth_tracks(linked: pd.DataFrame, fps: float, params: dict | None = None) -> pd.DataFrame:

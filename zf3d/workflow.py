@@ -161,24 +161,27 @@ def check_calibration(exp: Experiment) -> None:
         )
 
 
-def check_fuse3d_method(exp: Experiment, method: str | None) -> None:
-    """``fuse3d.method: track3d`` reads every view's video: a stereo experiment with a
-    view of detections only cannot use it.
+def fuse3d_method(exp: Experiment, method: str | None) -> str:
+    """The 3D method ``fuse3d`` runs on the stereo experiment ``exp`` for ``fuse3d.method``
+    (default ``auto``): :func:`zf3d.fuse3d.resolve_method` with whether every view has a
+    video.
 
     Raises
     ------
     Zf3dError
-        Naming the views with detections only and the setting to change.
+        ``track3d`` on a stereo experiment with views of detections only: names the views
+        and the setting to change.
     """
-    if method != "track3d" or not exp.stereo:
-        return
+    from zf3d.fuse3d import resolve_method
+
     no_video = [v for v in exp.views if exp.video(v) is None]
-    if no_video:
+    if method == "track3d" and no_video:
         raise Zf3dError(
             f"fuse3d.method track3d reads every view's video, and view(s) {no_video} of "
             f"{exp.root / 'experiment.yaml'} have only detections; set fuse3d.method: link "
-            "in the workflow config (or --params)"
+            "(or auto) in the workflow config (or --params)"
         )
+    return resolve_method(method or "auto", not no_video)
 
 
 def targets(config: dict) -> dict[str, Target | Unloadable]:
@@ -209,7 +212,8 @@ def targets(config: dict) -> dict[str, Target | Unloadable]:
         try:
             exp = load_experiment(root)
             check_calibration(exp)
-            check_fuse3d_method(exp, config.get("fuse3d", {}).get("method"))
+            if exp.stereo:
+                fuse3d_method(exp, config.get("fuse3d", {}).get("method"))
             overlap = int(t2d.get("chunk_overlap", Target.chunk_overlap))
             tgts[out] = Target(exp, out, overlay, chunk_frames, overlap)
         except Zf3dError as err:
@@ -239,20 +243,20 @@ def video_input(tgt: Target, view: str) -> list[str]:
 
 
 def fuse3d_videos(tgt: Target, config: dict) -> list[str]:
-    """The videos ``fuse3d`` reads: every view's with ``fuse3d.method: track3d``, else none."""
-    if config["fuse3d"]["method"] != "track3d":
+    """The videos ``fuse3d`` reads: every view's where it runs ``track3d``, else none."""
+    if fuse3d_method(tgt.exp, config["fuse3d"]["method"]) != "track3d":
         return []
-    return [str(p) for p in (tgt.exp.video(v) for v in tgt.exp.views) if p is not None]
+    return [str(tgt.exp.video(v)) for v in tgt.exp.views]
 
 
 DETECT_KEYS = ("background_frames", "polarity", "threshold", "min_area_px")
 
 
-def fuse3d_detect_arg(config: dict) -> str:
+def fuse3d_detect_arg(tgt: Target, config: dict) -> str:
     """``--detect-params`` of ``fuse3d``: the ``track2d`` detection settings, which
-    ``method: track3d`` detects with; empty otherwise, so that only what a method reads
-    reruns it when changed."""
-    if config["fuse3d"]["method"] != "track3d":
+    ``track3d`` detects with; empty otherwise, so that only what a method reads reruns it
+    when changed."""
+    if fuse3d_method(tgt.exp, config["fuse3d"]["method"]) != "track3d":
         return ""
     detect = {k: config["track2d"][k] for k in DETECT_KEYS if k in config["track2d"]}
     return "--detect-params " + shlex.quote(json_arg(detect))

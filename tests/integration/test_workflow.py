@@ -209,27 +209,33 @@ def test_mono_workflow_with_a_tank_frame_gives_mm_on_the_plane(tmp_path):
     assert (err <= bound).mean() > 0.9, (err, bound)
 
 
-def test_fuse3d_method_track3d_follows_the_fish_through_the_videos(stereo_run, tmp_path):
-    """The 3D particle filter as the 3D stage: only fuse3d and what reads it run again."""
+def test_fuse3d_method_auto_runs_track3d_and_link_reruns_only_fuse3d(stereo_run, tmp_path):
+    """The default (auto) follows the fish through the videos with the 3D particle filters;
+    fuse3d.method: link reruns only fuse3d and what reads it."""
     import shutil
 
     import yaml
 
     exp, out = stereo_run
+    meta = yaml.safe_load((out / "tracks3d.meta.yaml").read_text())
+    assert meta["method"] == "track3d"  # every view has a video
+    assert "track3d:" in (out / "logs" / "fuse3d.log").read_text()
+    t3 = pd.read_csv(out / "tracks3d.csv")
+    assert sorted(t3["id"].unique()) == [0, 1, 2]
+    assert (t3["sigma_mm"] > 0).all() and t3["reproj_px"].isna().all()
+    assert (t3[[c for c in t3 if c.startswith("id_")]] >= 0).mean().min() > 0.8  # relabel2d
     results = tmp_path / "results"
     shutil.copytree(out.parent, results)  # copy2: the times stay, nothing upstream is stale
     override = tmp_path / "override.yaml"
-    override.write_text("fuse3d:\n  method: track3d\n")
+    override.write_text("fuse3d:\n  method: link\n")
+    # a new working directory has no record of the params: force fuse3d
     run = _snakemake(tmp_path, exp, results, "--configfile", str(override), "--forcerun", "fuse3d")
     jobs = _job_stats(run.stdout + run.stderr)
     assert jobs.get("fuse3d") == 1 and "track2d" not in jobs and "calibrate" not in jobs, jobs
     new = results / out.name
-    meta = yaml.safe_load((new / "tracks3d.meta.yaml").read_text())
-    assert meta["method"] == "track3d"
-    assert "track3d:" in (new / "logs" / "fuse3d.log").read_text()
-    t3 = pd.read_csv(new / "tracks3d.csv")
-    assert sorted(t3["id"].unique()) == [0, 1, 2]
-    assert (t3["sigma_mm"] > 0).all() and t3["reproj_px"].isna().all()
-    assert (t3[[c for c in t3 if c.startswith("id_")]] >= 0).mean().min() > 0.8  # relabel2d
+    assert yaml.safe_load((new / "tracks3d.meta.yaml").read_text())["method"] == "link"
+    linked = pd.read_csv(new / "tracks3d.csv")
+    assert sorted(linked["id"].unique()) == [0, 1, 2]
+    assert linked["reproj_px"].notna().any()  # triangulated
     m = json.loads((new / "evaluation.json").read_text())["3d"]
     assert m["mota"] >= 0.85 and m["motp"] < 3.0, m

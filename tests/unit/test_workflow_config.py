@@ -118,27 +118,44 @@ def test_track3d_schema_defaults_are_the_modules():
     props = schema["properties"]["fuse3d"]["properties"]
     given = {k: v["default"] for k, v in props["track3d"]["properties"].items()}
     assert given == {**track3d.DEFAULTS, "seed": 0}
-    assert props["method"]["default"] == "link"
+    assert props["method"]["default"] == "auto"
 
 
 def test_fuse3d_reads_videos_and_detection_settings_only_with_track3d(tmp_path):
-    from zf3d.workflow import fuse3d_detect_arg, fuse3d_videos
+    from zf3d.workflow import fuse3d_detect_arg, fuse3d_method, fuse3d_videos
 
     exp = _exp(tmp_path / "e")
-    tgt = targets({"experiments": [str(exp)], "results": str(tmp_path / "r")})
-    tgt = next(iter(tgt.values()))
-    cfg = {"fuse3d": {"method": "link"}, "track2d": {"threshold": 25, "workers": 4}}
-    assert fuse3d_videos(tgt, cfg) == [] and fuse3d_detect_arg(cfg) == ""
-    cfg["fuse3d"]["method"] = "track3d"
-    arg = fuse3d_detect_arg(cfg)
-    # only the detection settings: a changed worker count does not rerun the 3D stage
-    assert arg.startswith("--detect-params ") and "threshold" in arg and "workers" not in arg
-    assert fuse3d_videos(tgt, cfg) == []  # detections only: nothing to read (fuse3d errs)
+
+    def target():
+        cfg = {"experiments": [str(exp)], "results": str(tmp_path / "r")}
+        return next(iter(targets(cfg).values()))
+
+    tgt = target()
+    t2d = {"threshold": 25, "workers": 4}
+    # detections only: auto is link, which reads no video and no detection setting
+    for method in ("link", "auto"):
+        cfg = {"fuse3d": {"method": method}, "track2d": t2d}
+        assert fuse3d_method(tgt.exp, method) == "link"
+        assert fuse3d_videos(tgt, cfg) == [] and fuse3d_detect_arg(tgt, cfg) == ""
+    with pytest.raises(Zf3dError, match="have only detections"):
+        fuse3d_method(tgt.exp, "track3d")
     (exp / "videos").mkdir()
     for v in ("top", "front"):
         (exp / "videos" / f"{v}.mp4").write_bytes(b"")
-    tgt = next(iter(targets({"experiments": [str(exp)], "results": str(tmp_path / "r")}).values()))
-    assert [Path(p).name for p in fuse3d_videos(tgt, cfg)] == ["top.mp4", "front.mp4"]
+    tgt = target()
+    # every view has a video: auto is track3d, and reads them with the detection settings
+    for method, want in [("auto", "track3d"), ("track3d", "track3d"), ("link", "link")]:
+        cfg = {"fuse3d": {"method": method}, "track2d": t2d}
+        assert fuse3d_method(tgt.exp, method) == want
+        arg = fuse3d_detect_arg(tgt, cfg)
+        names = [Path(p).name for p in fuse3d_videos(tgt, cfg)]
+        if want == "track3d":
+            # only the detection settings: a changed worker count does not rerun the 3D stage
+            assert arg.startswith("--detect-params ") and "threshold" in arg
+            assert "workers" not in arg
+            assert names == ["top.mp4", "front.mp4"]
+        else:
+            assert arg == "" and names == []
 
 
 def test_config_strings_from_the_command_line_are_read_as_numbers():

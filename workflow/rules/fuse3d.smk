@@ -2,7 +2,7 @@ rule fuse3d:
     input:
         calibration="{out}/calibration.yaml",
         tracks=lambda w: [f"{w.out}/tracks2d/{v}.csv" for v in TARGETS[w.out].exp.views],
-        # fuse3d.method track3d: the videos too
+        # where fuse3d runs track3d (fuse3d.method auto with videos): the videos too
         videos=lambda w: wf.fuse3d_videos(TARGETS[w.out], config),
     output:
         "{out}/tracks3d.csv",
@@ -10,7 +10,7 @@ rule fuse3d:
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
         cfg=wf.json_arg(config["fuse3d"]),
-        detect=wf.fuse3d_detect_arg(config),
+        detect=lambda w: wf.fuse3d_detect_arg(TARGETS[w.out], config),
     log:
         "{out}/logs/fuse3d.log",
     conda:
