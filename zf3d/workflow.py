@@ -262,6 +262,20 @@ def fuse3d_detect_arg(tgt: Target, config: dict) -> str:
     return "--detect-params " + shlex.quote(json_arg(detect))
 
 
+# experiment.yaml keys that only describe the recording: editing them reruns nothing
+DESCRIPTIVE_KEYS = ("notes", "tank_mm")
+
+
+def settings_arg(tgt: Target) -> str:
+    """``experiment.yaml``'s settings as compact JSON, without :data:`DESCRIPTIVE_KEYS`.
+
+    The rules that read the file take this as a ``params:`` entry instead of the file as an
+    input: a changed setting (``fish``, ``arena``, ...) reruns them through Snakemake's
+    params trigger, and an edited note or a new comment reruns nothing.
+    """
+    return json_arg({k: v for k, v in tgt.exp.config.items() if k not in DESCRIPTIVE_KEYS})
+
+
 def calib_inputs(tgt: Target) -> list[str]:
     given = tgt.exp.root / "calibration.yaml"
     if given.is_file():

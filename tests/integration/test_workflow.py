@@ -102,6 +102,20 @@ def test_rerun_is_a_no_op_and_param_change_reruns_only_dependents(stereo_run, tm
     dry = _snakemake(cwd, exp, results, "-n", "--configfile", str(override))
     jobs = _job_stats(dry.stdout + dry.stderr)
     assert jobs.get("fuse3d") == 1 and "track2d" not in jobs and "calibrate" not in jobs, jobs
+    # experiment.yaml: an edited note reruns nothing, a changed setting the stages reading it
+    yml = exp / "experiment.yaml"
+    before = yml.read_text()
+    try:
+        yml.write_text(before.replace("notes: ", "notes: checked by hand; ", 1) + "# a comment\n")
+        assert "notes: checked by hand" in yml.read_text()
+        dry = _snakemake(cwd, exp, results, "-n")
+        assert "Nothing to be done" in dry.stdout + dry.stderr, dry.stdout[-2000:]
+        yml.write_text(before.replace("fish: 3", "fish: 2", 1))
+        dry = _snakemake(cwd, exp, results, "-n")
+        jobs = _job_stats(dry.stdout + dry.stderr)
+        assert jobs.get("track2d") == 2 and jobs.get("calibrate") == 1, jobs
+    finally:
+        yml.write_text(before)
 
 
 def test_mono_workflow(tmp_path):

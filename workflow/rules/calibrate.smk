@@ -1,12 +1,13 @@
 rule calibrate:
     input:
-        exp=lambda w: f"{wf.exp_dir(TARGETS[w.out])}/experiment.yaml",
         boards=lambda w: wf.calib_inputs(TARGETS[w.out]),
     output:
         "{out}/calibration.yaml",
         "{out}/calibration_qc.png",
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        # experiment.yaml's settings, not the file: an edited note reruns nothing
+        settings=lambda w: wf.settings_arg(TARGETS[w.out]),
         cfg=wf.json_arg(config["calibrate"]),
     log:
         "{out}/logs/calibrate.log",

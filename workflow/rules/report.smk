@@ -17,13 +17,13 @@ rule overlay:
     input:
         tracks="{out}/tracks2d/{view}.csv",
         video=lambda w: wf.video_input(TARGETS[w.out], w.view),
-        # the arena drawn comes from experiment.yaml
-        exp=lambda w: f"{wf.exp_dir(TARGETS[w.out])}/experiment.yaml",
     output:
         video="{out}/overlay/{view}.mp4",
         still="{out}/overlay/{view}.png",
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        # the arena drawn comes from experiment.yaml's settings
+        settings=lambda w: wf.settings_arg(TARGETS[w.out]),
         trail=config["overlay"]["trail"],
         scale=config["overlay"]["scale"],
     log:

@@ -1,6 +1,5 @@
 rule track2d:
     input:
-        exp=lambda w: f"{wf.exp_dir(TARGETS[w.out])}/experiment.yaml",
         video=lambda w: wf.video_input(TARGETS[w.out], w.view),
         # with track2d.chunk_jobs: the chunks' tables, joined here (else none)
         chunks=lambda w: TARGETS[w.out].track2d_chunks(w.view),
@@ -8,6 +7,8 @@ rule track2d:
         "{out}/tracks2d/{view}.csv",
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        # experiment.yaml's settings, not the file: an edited note reruns nothing
+        settings=lambda w: wf.settings_arg(TARGETS[w.out]),
         cfg=wf.json_arg(config["track2d"]),
         join=lambda w: wf.join_arg(TARGETS[w.out].track2d_chunks(w.view)),
     threads: config["track2d"]["workers"]
@@ -23,7 +24,6 @@ rule track2d:
 rule track2d_chunk:
     # one chunk of a long video (track2d.chunk_jobs): a job of its own, e.g. on a cluster
     input:
-        exp=lambda w: f"{wf.exp_dir(TARGETS[w.out])}/experiment.yaml",
         video=lambda w: wf.video_input(TARGETS[w.out], w.view),
     output:
         temp("{out}/tracks2d/chunks/{view}.{k}.csv"),
@@ -31,6 +31,8 @@ rule track2d_chunk:
         k=r"\d+",
     params:
         exp=lambda w: wf.exp_dir(TARGETS[w.out]),
+        # experiment.yaml's settings, not the file: an edited note reruns nothing
+        settings=lambda w: wf.settings_arg(TARGETS[w.out]),
         cfg=wf.json_arg(config["track2d"]),
     log:
         "{out}/logs/track2d_{view}.{k}.log",
