@@ -906,7 +906,8 @@ def build_parser() -> argparse.ArgumentParser:
         "fuse3d",
         cmd_fuse3d,
         "associate views, triangulate, link (method link) or follow the fish through the "
-        "videos in 3D (method track3d), smooth -> OUT/tracks3d.csv",
+        "videos in 3D (method track3d; the default auto runs it where every view has a "
+        "video), smooth -> OUT/tracks3d.csv",
     )
     p.add_argument("--params", help="the fuse3d config section, as JSON or a YAML file")
     p.add_argument(
