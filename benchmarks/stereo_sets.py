@@ -4,18 +4,23 @@ One video's 3D IDF1 moves by 0.1-0.2 with single identity decisions, so a change
 3D linker is judged on several recordings: ``--fish5`` stereo sets of 5 fish (synthetic
 seeds ``--seed5`` onwards) and ``--fish10`` of 10 fish (``--seed10`` onwards), each
 ``--frames`` long, rendered by :func:`zf3d.synth.make_experiment` without calibration
-boards (the true cameras of ``gt/cameras.yaml`` stand in for a calibration). Every view is
-2D-tracked once (:func:`zf3d.track2d.track_source`, tracker seed ``--tracker-seed``) and
-kept in ``--cache``, so later runs only fuse. Then :func:`zf3d.fuse3d.fuse` runs with each
-``--params`` given (JSON, the ``fuse3d`` section; default: the defaults; with
-``"method": "track3d"`` it also reads the videos) and
+boards (the true cameras of ``gt/cameras.yaml`` stand in for a calibration). With
+``--calibrated`` each recording is calibrated once from its rendered boards (``zf3d
+calibrate``, kept as ``cal/calibration.yaml``) and the 3D stages use that, as the workflow
+does: ``track3d`` does worse with a real calibration than with the true cameras, so tune
+it that way (docs/benchmarks.md). Every view is 2D-tracked once
+(:func:`zf3d.track2d.track_source`, tracker seed ``--tracker-seed``) and kept in
+``--cache``, so later runs only fuse. Then :func:`zf3d.fuse3d.fuse` runs with each
+``--params`` given (JSON, the ``fuse3d`` section; default: the defaults, whose ``method:
+auto`` is ``track3d`` here, as every view has a video; ``{"method": "link"}`` for the
+other) and
 :func:`zf3d.evaluate.evaluate` scores the 3D tracks at 10 mm. Prints a Markdown table: per
 parameter set, MOTA / IDF1 / ID switches / RMSE per recording and the means per fish count.
 
 Usage::
 
     python benchmarks/stereo_sets.py [--cache DIR] [--fish5 6] [--fish10 4] [--frames 600]
-        [--params '{}' '{"pairing_gate": 0}' ...] [--workers 2]
+        [--params '{}' '{"method": "link"}' ...] [--calibrated] [--workers 2]
 """
 
 from __future__ import annotations
@@ -43,6 +48,40 @@ def _make(job: tuple) -> str:
     return out.name
 
 
+def _calibrate(job: tuple) -> str:
+    """``exp/cal/calibration.yaml`` from the recording's boards, rendered again (the same
+    seed gives the same cameras) into a scratch folder that is removed afterwards."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    from zf3d.synth import make_experiment
+
+    exp, fish, frames, seed = job
+    out = exp / "cal" / "calibration.yaml"
+    if out.is_file():
+        return exp.name
+    with tempfile.TemporaryDirectory(dir=exp.parent) as tmp:
+        boards = make_experiment(Path(tmp) / exp.name, fish=fish, frames=frames, seed=seed)
+        if (boards / "gt" / "cameras.yaml").read_text() != (
+            exp / "gt" / "cameras.yaml"
+        ).read_text():
+            raise SystemExit(f"{exp}: rendering seed {seed} again gave other cameras")
+        cmd = [
+            sys.executable,
+            "-m",
+            "zf3d",
+            "calibrate",
+            str(boards),
+            "--out",
+            str(Path(tmp) / "cal"),
+        ]
+        subprocess.run(cmd, check=True, capture_output=True)
+        out.parent.mkdir(exist_ok=True)
+        shutil.copy(Path(tmp) / "cal" / "calibration.yaml", out)
+    return exp.name
+
+
 def _track(job: tuple) -> str:
     from zf3d.io.tables import write_table
     from zf3d.io.video import FrameSource
@@ -64,10 +103,10 @@ def _fuse(job: tuple) -> tuple:
     from zf3d.io.calibration import read_calibration
     from zf3d.io.video import FrameSource
 
-    exp, fish, seed, params = job
-    group = read_calibration(exp / "gt" / "cameras.yaml")
+    exp, fish, seed, params, calibrated = job
+    group = read_calibration(exp / ("cal/calibration.yaml" if calibrated else "gt/cameras.yaml"))
     tracks = {v: pd.read_csv(exp / f"tracks2d_seed{seed}" / f"{v}.csv") for v in VIEWS}
-    # method track3d reads the videos (detection with the track2d defaults)
+    # method track3d (auto's choice) reads the videos (detection with the track2d defaults)
     sources = [FrameSource(exp / "videos" / f"{v}.mp4") for v in group.names]
     res = fuse(group, tracks, fish, FPS, params, sources)
     m = evaluate(
@@ -86,6 +125,11 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--tracker-seed", type=int, default=0)
     ap.add_argument("--params", nargs="+", default=["{}"], help="fuse3d sections (JSON)")
+    ap.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="calibrate each recording from its boards and use that, not the true cameras",
+    )
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
     sys.path.insert(0, str(REPO))
@@ -117,18 +161,22 @@ def main() -> None:
         list(ex.map(_make, [(e, n, a.frames, s) for e, n, s in exps]))
         jobs = [(e, v, n, a.tracker_seed) for e, n, _ in exps for v in VIEWS]
         list(ex.map(_track, jobs))
+        if a.calibrated:
+            list(ex.map(_calibrate, [(e, n, a.frames, s) for e, n, s in exps]))
         print(
             f"recordings and 2D tracks ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr
         )
         results = []
         for p in params:
             t1 = time.perf_counter()
-            results.append(list(ex.map(_fuse, [(e, n, a.tracker_seed, p) for e, n, _ in exps])))
+            fuse_jobs = [(e, n, a.tracker_seed, p, a.calibrated) for e, n, _ in exps]
+            results.append(list(ex.map(_fuse, fuse_jobs)))
             print(f"fuse {json.dumps(p)}: {time.perf_counter() - t1:.0f} s", file=sys.stderr)
     lines = [
         f"3D on synthetic stereo sets, {time.strftime('%Y-%m-%d')}, `python "
         f"benchmarks/stereo_sets.py --fish5 {a.fish5} --fish10 {a.fish10} --seed5 {a.seed5} "
-        f"--seed10 {a.seed10} --frames {a.frames} --tracker-seed {a.tracker_seed}`; "
+        f"--seed10 {a.seed10} --frames {a.frames} --tracker-seed {a.tracker_seed}"
+        f"{' --calibrated' if a.calibrated else ''}`; "
         "MOTA / IDF1 / ID switches at 10 mm / RMSE of the matches (mm)",
         "",
         "| fuse3d | "
