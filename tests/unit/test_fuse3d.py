@@ -60,11 +60,25 @@ def test_link3d_keeps_n_identities_and_fuse_scores_well(stereo_group):
     assert linked["id"].nunique() == 4 and linked.groupby("frame")["id"].nunique().max() == 4
     assert linked["reproj_px"].median() < 0.5
     res = fuse(stereo_group, tracks, n_fish=4, fps=30.0)
+    assert res.attrs["method"] == "link"  # the default, auto, without videos
     assert sorted(res["id"].unique()) == [0, 1, 2, 3]
     m = evaluate(res, gt, threshold=5.0)
     assert m["mota"] > 0.99 and m["idf1"] > 0.99 and m["num_switches"] == 0
     assert {"vx", "sigma_mm", "n_views", "reproj_px", "id_top", "id_front"} <= set(res.columns)
     assert m["motp"] < 0.5  # mm
+
+
+def test_resolve_method_auto_picks_track3d_only_with_every_video():
+    from zf3d.fuse3d import resolve_method
+
+    assert resolve_method("auto", videos=True) == "track3d"
+    assert resolve_method("auto", videos=False) == "link"
+    assert resolve_method("link", videos=True) == "link"
+    assert resolve_method("track3d", videos=True) == "track3d"
+    with pytest.raises(Zf3dError, match="use fuse3d.method: link"):
+        resolve_method("track3d", videos=False)
+    with pytest.raises(Zf3dError, match="'trak3d'; use one of auto, link, track3d"):
+        resolve_method("trak3d", videos=True)
 
 
 def test_method_track3d_without_the_videos_is_an_error(stereo_group):
