@@ -84,8 +84,8 @@ def cmd_check(a) -> None:
 
     exp = load_experiment(a.experiment)
     check_calibration(exp)
-    if exp.stereo:
-        fuse3d_method(exp, a.fuse3d_method)
+    # the 3D method fuse3d will run (auto: track3d where every view has a video)
+    method3d = fuse3d_method(exp, a.fuse3d_method) if exp.stereo else None
     sources = view_sources(exp)
     views = {}
     for v in exp.views:
@@ -111,8 +111,15 @@ def cmd_check(a) -> None:
         "stereo": exp.stereo,
         "views": views,
         "calibration": "given" if given else "boards" if exp.has_calibration_images else "none",
+        **({"fuse3d_method": method3d} if method3d else {}),
     }
-    log.info("%s: %d fish, views %s: looks fine", exp.root, exp.fish, ", ".join(exp.views))
+    log.info(
+        "%s: %d fish, views %s%s: looks fine",
+        exp.root,
+        exp.fish,
+        ", ".join(exp.views),
+        f", 3D method {method3d}" if method3d else "",
+    )
     if a.out:
         with atomic_path(a.out) as tmp:
             tmp.write_text(yaml.safe_dump(summary, sort_keys=False))

@@ -77,7 +77,10 @@ def test_track3d_on_views_of_detections_only_fails_at_planning(tmp_path, capsys)
     assert code != 0 and len(err) == 1 and "have only detections" in err[0], err
     assert not out.exists()
     assert cli.main(["check", str(root), "--fuse3d-method", "link", "--out", str(out)]) == 0
-    assert out.is_file()
+    assert yaml.safe_load(out.read_text())["fuse3d_method"] == "link"
+    # the default, auto, is link here: no view has a video
+    assert cli.main(["check", str(root), "--out", str(out)]) == 0
+    assert yaml.safe_load(out.read_text())["fuse3d_method"] == "link"
 
 
 def test_json_arg_is_stable():
