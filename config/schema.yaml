@@ -87,7 +87,7 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      method: {enum: [auto, link, track3d], default: auto, description: "auto: track3d where every view has a video, link where some view has detections only. link: pair the views' 2D tracks, triangulate and link in 3D (zf3d.fuse3d). track3d: start from those linked tracks, then follow every fish with a 3D particle filter weighted by both views' foreground at once (zf3d.track3d; reads the videos, about 35-40 frames/s for 10 fish on two cores). Synthetic stereo, docs/benchmarks.md: 10 fish, 1800 frames, 3D IDF1 link 0.718, track3d 0.850, switches 27.7 and 6.7, RMSE 1.80 and 1.63 mm (3 runs); on the 5-fish demo neither makes a switch."}
+      method: {enum: [auto, link, track3d], default: auto, description: "auto: track3d where every view has a video, link where some view has detections only. link: pair the views' 2D tracks, triangulate and link in 3D (zf3d.fuse3d). track3d: start from those linked tracks, then follow every fish with a 3D particle filter weighted by both views' foreground at once (zf3d.track3d; reads the videos, about 35-40 frames/s for 10 fish on two cores). Synthetic stereo, docs/benchmarks.md: 10 fish, 1800 frames, calibrated cameras, 3D IDF1 link 0.756, track3d 0.809, switches 33.0 and 8.7, RMSE 1.79 and 1.63 mm (3 runs); on the 5-fish demo track3d makes no switch."}
       track3d:
         type: object
         default: {}
