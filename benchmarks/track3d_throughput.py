@@ -9,7 +9,8 @@ counted as frame pairs per second):
   images of both views, as the stage detects);
 - the filter alone: :func:`zf3d.track3d.track_labels` on label images held in memory;
 - the stage: :func:`zf3d.track3d.track` (detection runs ahead in a thread while the
-  filter works), and its ratio to decoding.
+  filter works; then the backward run over the kept label images), and its ratio to
+  decoding; and the stage with ``backward: false``.
 
 The recording is one of ``benchmarks/stereo_sets.py``'s (same cache, made and 2D-tracked
 there if absent): ``--fish`` fish, synthetic seed ``--seed``, ``--frames`` frames.
@@ -85,10 +86,13 @@ def main() -> None:
                          np.random.default_rng(0), points=points)  # fmt: skip
     rows.append(("the filter alone (label images in memory)", n / (time.perf_counter() - t0)))
     del labels
-    t0 = time.perf_counter()
-    track3d.track(group, sources(), linked, tracks, a.fish, FPS, {}, None, 30.0)
-    stage = n / (time.perf_counter() - t0)
-    rows.append(("the stage (`track3d.track`, detection in a thread)", stage))
+    for name, params in (
+        ("the stage (`track3d.track`, detection in a thread; forward and backward)", {}),
+        ("the stage, forward only (`backward: false`)", {"backward": False}),
+    ):
+        t0 = time.perf_counter()
+        track3d.track(group, sources(), linked, tracks, a.fish, FPS, params, None, 30.0)
+        rows.append((name, n / (time.perf_counter() - t0)))
     print(
         f"track3d throughput, {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, `python "
         f"benchmarks/track3d_throughput.py --fish {a.fish} --seed {a.seed} --frames "

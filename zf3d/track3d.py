@@ -29,6 +29,7 @@ from scipy.optimize import linear_sum_assignment
 
 from zf3d.camera import CameraGroup, closest_point_to_rays
 from zf3d.errors import Zf3dError
+from zf3d.io.labels import LabelStore
 from zf3d.io.tables import COV_COLUMNS, covariance_columns
 from zf3d.kernels import ellipse_labels, shared_coverage
 from zf3d.threads import prefetch
@@ -55,6 +56,8 @@ DEFAULTS = {
     "lost_frames": 3,  # ... after this many frames in a row
     "duplicate_mm": 2.0,  # the lighter of two fish this close is lost
     "gate_mm": 5.0,  # a re-start pairs free foreground across the views within this ray distance
+    # a second run backward in time; where the two disagree, body lengths decide
+    "backward": True,
 }
 _FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
 COVER_SCALE = (1.2, 2.0)  # re-start: kept fish erase their bodies' ellipses this much larger
@@ -720,15 +723,54 @@ def track(
         n_fish,
         np.round(length, 1).tolist(),
     )
+    backward = bool(p.pop("backward"))
     n_frames = min(len(s) for s in sources)
     # decoding and detection run ahead in a thread (OpenCV releases the GIL)
     labels = prefetch(label_stream(sources, params2d, n_fish), PREFETCH_FRAMES)
-    frames = progress(labels, n_frames, "track3d", log)
     rng = np.random.default_rng(int(p.pop("seed")))
-    t0 = time.perf_counter()
     pts = linked_points(fused, tracks2d)
-    res = track_labels(group, frames, start, velocity, length, width, p, rng, points=pts)
-    n = res["frame"].nunique()
-    log.info("track3d: %d frames at %.1f frames/s", n, n / max(time.perf_counter() - t0, 1e-9))
-    res = view_ids(group, res, tracks2d, link_gate_px)
+    with LabelStore() as store:
+        frames = progress(store.record(labels) if backward else labels, n_frames, "track3d", log)
+        t0 = time.perf_counter()
+        res = track_labels(group, frames, start, velocity, length, width, p, rng, points=pts)
+        n = res["frame"].nunique()
+        log.info("track3d: %d frames at %.1f frames/s", n, n / max(time.perf_counter() - t0, 1e-9))
+        res = view_ids(group, res, tracks2d, link_gate_px)
+        if backward:
+            res = _with_backward_run(
+                group, store, fused, res, tracks2d, (length, width), fps, p, rng, pts
+            )
     return res.assign(shared=False, reproj_px=np.nan)
+
+
+def _with_backward_run(group, store, fused, forward, tracks2d, sizes, fps, p, rng, points):
+    """``forward`` reconciled (:func:`zf3d.reconcile.reconcile`) with a run backward in time.
+
+    The backward run starts from the linked tracks at the last frame, velocities
+    reversed, and reads the label images ``store`` kept; the body lengths that decide
+    are measured along the forward run's tracks. Without lengths there is nothing to
+    decide by, and ``forward`` is returned as it is.
+    """
+    from zf3d.fuse3d import body_lengths
+    from zf3d.progress import progress
+    from zf3d.reconcile import reconcile
+
+    lengths, view = body_lengths(group, forward, tracks2d, fps)
+    if view is None:
+        log.info("track3d: no steady body lengths, so no backward run to reconcile with")
+        return forward
+    last = len(store) - 1
+    start, velocity = start_from(fused, len(sizes[0]), fps, frame=last)
+    frames = progress(store.reverse(), len(store), "track3d backward", log)
+    back = {last - f: x for f, x in points.items()}
+    run = track_labels(group, frames, start, -velocity, *sizes, p, rng, points=back)
+    run["frame"] = last - run["frame"]
+    out, info = reconcile(forward, run.sort_values(["frame", "id"]), lengths, fps)
+    log.info(
+        "track3d: backward run: %d disputes with the forward run, %d exchanges undone "
+        "(lengths from view %s)",
+        info["disputes"],
+        info["exchanged"],
+        view,
+    )
+    return out

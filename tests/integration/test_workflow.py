@@ -233,7 +233,9 @@ def test_fuse3d_method_auto_runs_track3d_and_link_reruns_only_fuse3d(stereo_run,
     exp, out = stereo_run
     meta = yaml.safe_load((out / "tracks3d.meta.yaml").read_text())
     assert meta["method"] == "track3d"  # every view has a video
-    assert "track3d:" in (out / "logs" / "fuse3d.log").read_text()
+    log = (out / "logs" / "fuse3d.log").read_text()
+    assert "track3d:" in log
+    assert "track3d: backward run:" in log  # the second pass, reconciled by body lengths
     t3 = pd.read_csv(out / "tracks3d.csv")
     assert sorted(t3["id"].unique()) == [0, 1, 2]
     assert (t3["sigma_mm"] > 0).all() and t3["reproj_px"].isna().all()
