@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -32,6 +33,8 @@ from zf3d.errors import Zf3dError
 from zf3d.io.labels import LabelStore
 from zf3d.io.tables import COV_COLUMNS, covariance_columns
 from zf3d.kernels import ellipse_labels, shared_coverage
+from zf3d.progress import progress
+from zf3d.reconcile import reconcile
 from zf3d.threads import prefetch
 from zf3d.track2d import systematic_resample, unit_disc_points
 
@@ -680,7 +683,10 @@ def track(
     their body sizes (:func:`body_sizes`); a fish those tracks miss at frame 0 starts
     where foreground nobody covers pairs across the views. From there the particles are
     weighed by the videos and, with ``link_weight``, by the linked tracks' measured
-    positions (:func:`linked_points`, no identities).
+    positions (:func:`linked_points`, no identities). With ``backward`` (the default) the
+    filters also run backward in time from the last frame, side by side with the forward
+    run, and :func:`zf3d.reconcile.reconcile` undoes the forward run's exchanges that the
+    backward run and the body lengths agree on.
 
     Parameters
     ----------
@@ -708,7 +714,7 @@ def track(
         :func:`track_labels`'s table with ``id_<view>``, ``shared`` (False) and
         ``reproj_px`` (NaN), the rows :func:`zf3d.fuse3d.smooth_tracks` takes.
     """
-    from zf3d.progress import progress
+    from zf3d.fuse3d import body_lengths
 
     p = {**DEFAULTS, "seed": 0, **(params or {})}
     unknown = set(p) - set(DEFAULTS) - {"seed"}
@@ -724,53 +730,67 @@ def track(
         np.round(length, 1).tolist(),
     )
     backward = bool(p.pop("backward"))
-    n_frames = min(len(s) for s in sources)
-    # decoding and detection run ahead in a thread (OpenCV releases the GIL)
-    labels = prefetch(label_stream(sources, params2d, n_fish), PREFETCH_FRAMES)
-    rng = np.random.default_rng(int(p.pop("seed")))
+    seed = int(p.pop("seed"))
     pts = linked_points(fused, tracks2d)
-    with LabelStore() as store:
-        frames = progress(store.record(labels) if backward else labels, n_frames, "track3d", log)
-        t0 = time.perf_counter()
-        res = track_labels(group, frames, start, velocity, length, width, p, rng, points=pts)
-        n = res["frame"].nunique()
-        log.info("track3d: %d frames at %.1f frames/s", n, n / max(time.perf_counter() - t0, 1e-9))
-        res = view_ids(group, res, tracks2d, link_gate_px)
-        if backward:
-            res = _with_backward_run(
-                group, store, fused, res, tracks2d, (length, width), fps, p, rng, pts
-            )
+    n_frames = min(len(s) for s in sources)
+    frames = label_stream(sources, params2d, n_fish)
+    if backward and body_lengths(group, fused, tracks2d, fps)[1] is None:
+        log.info("track3d: no steady body lengths to reconcile a backward run with")
+        backward = False
+    if not backward:
+        # decoding and detection run ahead in a thread (OpenCV releases the GIL)
+        frames = progress(prefetch(frames, PREFETCH_FRAMES), n_frames, "track3d", log)
+        res = _timed(group, frames, start, velocity, length, width, p, seed, pts)
+        return view_ids(group, res, tracks2d, link_gate_px).assign(shared=False, reproj_px=np.nan)
+    # detection runs ahead into the store; the forward filter follows it, the backward
+    # filter starts from the last frame once every frame is in (numba, OpenCV and large
+    # numpy operations release the GIL: the two filters run side by side)
+    with LabelStore() as store, ThreadPoolExecutor(1, thread_name_prefix="zf3d") as pool:
+        store.fill(frames)
+        try:
+            sizes = (length, width)
+            back = pool.submit(_backward_run, group, store, fused, sizes, fps, p, seed, pts)
+            frames = progress(store.forward(), n_frames, "track3d", log)
+            res = _timed(group, frames, start, velocity, length, width, p, seed, pts)
+            run = back.result()
+        except BaseException:
+            store.stop()  # the backward filter too
+            raise
+    res = view_ids(group, res, tracks2d, link_gate_px)
+    lengths, view = body_lengths(group, res, tracks2d, fps)
+    if view is not None:
+        res, info = reconcile(res, run, lengths, fps)
+        log.info(
+            "track3d: backward run: %d disputes with the forward run, %d exchanges undone "
+            "(lengths from view %s)",
+            info["disputes"],
+            info["exchanged"],
+            view,
+        )
     return res.assign(shared=False, reproj_px=np.nan)
 
 
-def _with_backward_run(group, store, fused, forward, tracks2d, sizes, fps, p, rng, points):
-    """``forward`` reconciled (:func:`zf3d.reconcile.reconcile`) with a run backward in time.
+def _timed(group, frames, start, velocity, length, width, p, seed, points) -> pd.DataFrame:
+    """:func:`track_labels` forward with the Generator of ``seed``, its speed logged."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    res = track_labels(group, frames, start, velocity, length, width, p, rng, points=points)
+    n = res["frame"].nunique()
+    log.info("track3d: %d frames at %.1f frames/s", n, n / max(time.perf_counter() - t0, 1e-9))
+    return res
 
-    The backward run starts from the linked tracks at the last frame, velocities
-    reversed, and reads the label images ``store`` kept; the body lengths that decide
-    are measured along the forward run's tracks. Without lengths there is nothing to
-    decide by, and ``forward`` is returned as it is.
+
+def _backward_run(group, store, fused, sizes, fps, p, seed, points) -> pd.DataFrame:
+    """The filters run backward in time over ``store``'s label images, in forward frame numbers.
+
+    They start from the linked tracks ``fused`` at the last frame, velocities reversed,
+    with their own Generator (seeded by ``(seed, 1)``).
     """
-    from zf3d.fuse3d import body_lengths
-    from zf3d.progress import progress
-    from zf3d.reconcile import reconcile
-
-    lengths, view = body_lengths(group, forward, tracks2d, fps)
-    if view is None:
-        log.info("track3d: no steady body lengths, so no backward run to reconcile with")
-        return forward
-    last = len(store) - 1
+    last = store.wait() - 1
     start, velocity = start_from(fused, len(sizes[0]), fps, frame=last)
-    frames = progress(store.reverse(), len(store), "track3d backward", log)
+    frames = progress(store.reverse(), last + 1, "track3d backward", log)
     back = {last - f: x for f, x in points.items()}
+    rng = np.random.default_rng([seed, 1])
     run = track_labels(group, frames, start, -velocity, *sizes, p, rng, points=back)
     run["frame"] = last - run["frame"]
-    out, info = reconcile(forward, run.sort_values(["frame", "id"]), lengths, fps)
-    log.info(
-        "track3d: backward run: %d disputes with the forward run, %d exchanges undone "
-        "(lengths from view %s)",
-        info["disputes"],
-        info["exchanged"],
-        view,
-    )
-    return out
+    return run.sort_values(["frame", "id"]).reset_index(drop=True)

@@ -117,7 +117,7 @@ def test_an_open_change_is_no_dispute():
         reconcile(_table(_two_fish()), _table(_two_fish()), np.zeros(3), FPS)
 
 
-def test_the_label_store_gives_the_frames_back_last_first():
+def test_the_label_store_gives_the_frames_in_order_and_back_last_first():
     rng = np.random.default_rng(0)
     # one view with few labels (kept as bytes), one with more than 255
     frames = [
@@ -125,11 +125,24 @@ def test_the_label_store_gives_the_frames_back_last_first():
         for _ in range(4)
     ]
     with LabelStore() as store:
-        passed = list(store.record(iter(frames)))
-        assert len(store) == 4
+        store.fill(iter(frames))
+        ahead = list(store.forward())  # read while the thread fills
+        assert store.wait() == len(store) == 4
         back = list(store.reverse())
-    assert all(p is f for p, f in zip(passed, frames, strict=True))
-    for got, want in zip(back, frames[::-1], strict=True):
+    for got, want in [*zip(ahead, frames, strict=True), *zip(back, frames[::-1], strict=True)]:
         for g, w in zip(got, want, strict=True):
             assert g.dtype == np.int32
             np.testing.assert_array_equal(g, w)
+
+
+def test_the_label_store_hands_a_detection_error_to_its_readers():
+    def frames():
+        yield [np.zeros((3, 3), np.int32)]
+        raise OSError("video.mp4: cannot decode frame 1")
+
+    with LabelStore() as store:
+        store.fill(frames())
+        with pytest.raises(OSError, match="cannot decode frame 1"):
+            list(store.forward())
+        with pytest.raises(OSError, match="cannot decode frame 1"):
+            list(store.reverse())
