@@ -5,12 +5,9 @@ in time, the same filter decides from the motion after it, and it errs at other 
 on the synthetic stereo sets the two runs share few of their identity exchanges
 (docs/benchmarks.md). Where the runs disagree, one of them exchanged two (or more) fish;
 the forward run's tracks show this as a change of their backward partners that closes on
-itself (track a's partner goes to track b and b's to a). Two witnesses say which run kept
-the fish apart: their body lengths, measured before and after the dispute, and a third
-tracker's identities (the reference: ``fuse3d``'s linked tracks, which follow the 2D
-trackers' identities). The backward run wins where the lengths fit it better by a clear
-margin, or else where more of the tracks keep their reference identity under its pairing;
-otherwise the forward run stands. The positions are always the forward run's.
+itself (track a's partner goes to track b and b's to a). The fish's body lengths,
+measured before and after the dispute, say which run kept them apart; where they do not
+differ clearly, the forward run stands. The positions are always the forward run's.
 
 Pure pandas / numpy: track tables in, the forward table relabelled out.
 """
@@ -32,7 +29,6 @@ LENGTH_WINDOW_S = 4.0  # lengths measured this long before and after a dispute, 
 LENGTH_GAP_FRAMES = 3  # ... leaving out this many frames next to it
 MIN_LENGTHS = 3  # rows with a length a median needs
 LENGTH_MARGIN_MM = 1.0  # the backward run wins by this much summed length difference, mm
-REFERENCE_WINDOW_S = 1.0  # a track's reference identity: the majority over this long
 
 POSITIONS = ["x", "y", "z"]
 
@@ -194,69 +190,6 @@ def length_mismatch(
     return total
 
 
-def reference_ids(forward: pd.DataFrame, reference: pd.DataFrame, match_mm: float = MATCH_MM):
-    """Per forward row, the id of the reference track it lies on (-1 for none).
-
-    Per frame the positions are paired by linear assignment on their distance, gated at
-    ``match_mm``.
-
-    Parameters
-    ----------
-    forward, reference : DataFrame
-        ``frame, id, x, y, z`` (mm).
-
-    Returns
-    -------
-    ndarray, shape (len(forward),), int
-    """
-    out = np.full(len(forward), -1, np.int64)
-    ref = _by_frame(reference)
-    rows_of = forward.groupby("frame").indices
-    X = forward[POSITIONS].to_numpy(float)
-    for f, rows in rows_of.items():
-        if int(f) not in ref:
-            continue
-        rid, rx = ref[int(f)]
-        d = np.linalg.norm(X[rows][:, None] - rx[None], axis=-1)
-        d = np.where(np.isfinite(d) & (d < match_mm), d, 1e9)
-        r, c = linear_sum_assignment(d)
-        ok = d[r, c] < 1e9
-        out[rows[r[ok]]] = rid[c[ok]]
-    return out
-
-
-def _majority(frames: np.ndarray, values: np.ndarray, lo: int, hi: int) -> int:
-    sel = (frames >= lo) & (frames <= hi) & (values >= 0)
-    if sel.sum() < MIN_LENGTHS:
-        return -1
-    vals, counts = np.unique(values[sel], return_counts=True)
-    return int(vals[np.argmax(counts)])
-
-
-def reference_votes(
-    series: dict[int, tuple[np.ndarray, np.ndarray]],
-    mapping: dict[int, int],
-    t0: int,
-    t1: int,
-    window: int,
-) -> int:
-    """How many of the tracks ``mapping`` joins keep their reference identity across it.
-
-    Parameters
-    ----------
-    series : dict of int to (ndarray, ndarray)
-        Forward id -> (frames, reference id per row, -1 for none).
-    mapping, t0, t1, window
-        As :func:`length_mismatch`.
-    """
-    votes = 0
-    for a, b in mapping.items():
-        ra = _majority(*series[a], t0 - LENGTH_GAP_FRAMES - window, t0 - LENGTH_GAP_FRAMES)
-        rb = _majority(*series[b], t1 + LENGTH_GAP_FRAMES, t1 + LENGTH_GAP_FRAMES + window)
-        votes += int(ra >= 0 and ra == rb)
-    return votes
-
-
 def _cut_frame(tracks: pd.DataFrame, moves: dict[int, int], lo: int, hi: int) -> int:
     """The frame in [lo, hi] where the exchanged tracks are nearest: the smallest summed
     jump from track ``f``'s position at the frame before to ``moves[f]``'s."""
@@ -281,10 +214,9 @@ def reconcile(
     backward: pd.DataFrame,
     lengths: np.ndarray,
     fps: float,
-    reference: pd.DataFrame | None = None,
     margin_mm: float = LENGTH_MARGIN_MM,
 ) -> tuple[pd.DataFrame, dict]:
-    """The forward run with its identities exchanged where the backward run and a witness agree.
+    """The forward run with its identities exchanged where the backward run and lengths agree.
 
     Parameters
     ----------
@@ -296,9 +228,6 @@ def reconcile(
         Body length measured at each forward row, mm; NaN where unknown.
     fps : float
         Frame rate, 1/s.
-    reference : DataFrame, optional
-        ``frame, id, x, y, z`` (mm): a third tracker's tracks of the same fish, whose ids
-        break the tie where the lengths do not decide (:func:`reference_votes`).
     margin_mm : float
         The backward run's pairing must fit the lengths better by this much.
 
@@ -317,11 +246,6 @@ def reconcile(
     frames = forward["frame"].to_numpy(int)
     ids = forward["id"].to_numpy(int)
     series = {int(i): (frames[ids == i], lengths[ids == i]) for i in np.unique(ids)}
-    ref = None
-    if reference is not None:
-        rids = reference_ids(forward, reference)
-        ref = {int(i): (frames[ids == i], rids[ids == i]) for i in np.unique(ids)}
-    ref_window = int(round(REFERENCE_WINDOW_S * fps))
     label = {int(i): int(i) for i in np.unique(ids)}  # forward id -> output id
     cuts: list[tuple[int, dict, list]] = []
     for d in found:
@@ -329,12 +253,7 @@ def reconcile(
         t0, t1 = d[0][0], d[-1][0]
         keep = length_mismatch(series, {f: f for f in moves}, t0, t1, window)
         swap = length_mismatch(series, moves, t0, t1, window)
-        # the lengths say backward, or else the reference tracks do (NaN: no lengths)
-        if not swap < keep - margin_mm and not (
-            ref is not None
-            and reference_votes(ref, moves, t0, t1, ref_window)
-            > reference_votes(ref, {f: f for f in moves}, t0, t1, ref_window)
-        ):
+        if not swap < keep - margin_mm:  # NaN: no lengths, the forward run stands
             continue
         new = dict(label)
         for f, g in moves.items():

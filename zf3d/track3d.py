@@ -686,7 +686,7 @@ def track(
     positions (:func:`linked_points`, no identities). With ``backward`` (the default) the
     filters also run backward in time from the last frame, side by side with the forward
     run, and :func:`zf3d.reconcile.reconcile` undoes the forward run's exchanges that the
-    backward run and the body lengths (or else the linked tracks' identities) agree on.
+    backward run and the body lengths agree on.
 
     Parameters
     ----------
@@ -759,7 +759,7 @@ def track(
     res = view_ids(group, res, tracks2d, link_gate_px)
     lengths, view = body_lengths(group, res, tracks2d, fps)
     if view is not None:
-        res, info = reconcile(res, run, lengths, fps, reference=fused)
+        res, info = reconcile(res, run, lengths, fps)
         log.info(
             "track3d: backward run: %d disputes with the forward run, %d exchanges undone "
             "(lengths from view %s)",

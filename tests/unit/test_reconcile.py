@@ -91,25 +91,6 @@ def test_without_a_clear_length_difference_the_forward_run_stands():
         pd.testing.assert_frame_equal(out, forward)
 
 
-def test_where_the_lengths_cannot_tell_a_reference_tracker_decides():
-    pos = _two_fish()
-    forward = _table(pos, swap_at=MEET + 1)
-    backward = _table(pos, ids=(7, 3))
-    same = _lengths(forward, pos, [33.0, 33.2])  # within the margin
-    # a reference that follows the fish sides with the backward run ...
-    right = _table(pos, ids=(4, 9))
-    out, info = reconcile(forward, backward, same, FPS, reference=right)
-    assert info == {"disputes": 1, "exchanged": 1}
-    fish = _fish_of(out, pos)
-    for i in (0, 1):
-        assert len(set(fish[out["id"].to_numpy() == i])) == 1
-    # ... one that made the forward run's exchange keeps it
-    wrong = _table(pos, swap_at=MEET + 2, ids=(4, 9))
-    out, info = reconcile(forward, backward, same, FPS, reference=wrong)
-    assert info == {"disputes": 1, "exchanged": 0}
-    pd.testing.assert_frame_equal(out, forward)
-
-
 def test_runs_that_agree_have_no_dispute_and_a_track_that_restarts_is_marked():
     pos = _two_fish()
     forward = _table(pos).assign(restart=False)
