@@ -1,4 +1,4 @@
-"""A forward and a backward run of a tracker reconciled: where they disagree, lengths decide.
+"""Identity exchanges undone by body lengths: where two runs disagree, and at every contact.
 
 A causal filter decides every contact of two fish from the motion before it. Run backward
 in time, the same filter decides from the motion after it, and it errs at other contacts:
@@ -8,6 +8,11 @@ the forward run's tracks show this as a change of their backward partners that c
 itself (track a's partner goes to track b and b's to a). The fish's body lengths,
 measured before and after the dispute, say which run kept them apart; where they do not
 differ clearly, the forward run stands. The positions are always the forward run's.
+
+The same lengths also check every contact of two tracks (:func:`check_contacts`): where the
+two fish came out of it with each other's lengths, the tracker exchanged them there, and
+they are exchanged back. This needs no second run, and it finds the exchanges both runs
+made.
 
 Pure pandas / numpy: track tables in, the forward table relabelled out.
 """
@@ -28,7 +33,9 @@ SPAN_S = 2.0  # the partner changes of one dispute close within this, s
 LENGTH_WINDOW_S = 4.0  # lengths measured this long before and after a dispute, s
 LENGTH_GAP_FRAMES = 3  # ... leaving out this many frames next to it
 MIN_LENGTHS = 3  # rows with a length a median needs
-LENGTH_MARGIN_MM = 1.0  # the backward run wins by this much summed length difference, mm
+LENGTH_MARGIN_MM = 1.0  # an exchange wins by this much summed length difference, mm
+CONTACT_MM = 10.0  # two tracks this close are in contact, mm
+CONTACT_JOIN_FRAMES = 30  # contacts of one pair this close in time are one contact
 
 POSITIONS = ["x", "y", "z"]
 
@@ -160,22 +167,19 @@ def _median_length(frames: np.ndarray, lengths: np.ndarray, lo: int, hi: int) ->
 def length_mismatch(
     series: dict[int, tuple[np.ndarray, np.ndarray]],
     mapping: dict[int, int],
-    t0: int,
-    t1: int,
-    window: int,
+    before: tuple[int, int],
+    after: tuple[int, int],
 ) -> float:
     """Summed |median length before - median length after| of the tracks ``mapping`` joins.
 
     Parameters
     ----------
     series : dict of int to (ndarray, ndarray)
-        Forward id -> (frames, body lengths in mm, NaN where unknown).
+        Track id -> (frames, body lengths in mm, NaN where unknown).
     mapping : dict of int to int
-        Forward id before the dispute -> forward id after it.
-    t0, t1 : int
-        First and last frame of the dispute.
-    window : int
-        Frames of lengths on either side.
+        Track id before the event -> track id after it.
+    before, after : tuple of int
+        First and last frame of the lengths taken before and after the event.
 
     Returns
     -------
@@ -184,10 +188,17 @@ def length_mismatch(
     """
     total = 0.0
     for a, b in mapping.items():
-        la = _median_length(*series[a], t0 - LENGTH_GAP_FRAMES - window, t0 - LENGTH_GAP_FRAMES)
-        lb = _median_length(*series[b], t1 + LENGTH_GAP_FRAMES, t1 + LENGTH_GAP_FRAMES + window)
-        total += abs(la - lb)
+        total += abs(_median_length(*series[a], *before) - _median_length(*series[b], *after))
     return total
+
+
+def _series(tracks: pd.DataFrame, lengths: np.ndarray) -> dict:
+    lengths = np.asarray(lengths, float)
+    if len(lengths) != len(tracks):
+        raise ValueError(f"reconcile: {len(lengths)} lengths for {len(tracks)} track rows")
+    frames = tracks["frame"].to_numpy(int)
+    ids = tracks["id"].to_numpy(int)
+    return {int(i): (frames[ids == i], lengths[ids == i]) for i in np.unique(ids)}
 
 
 def _cut_frame(tracks: pd.DataFrame, moves: dict[int, int], lo: int, hi: int) -> int:
@@ -238,31 +249,157 @@ def reconcile(
     dict
         ``disputes`` (found), ``exchanged`` (decided for the backward run).
     """
-    lengths = np.asarray(lengths, float)
-    if len(lengths) != len(forward):
-        raise ValueError(f"reconcile: {len(lengths)} lengths for {len(forward)} forward rows")
+    series = _series(forward, lengths)
     found = disputes(partner_changes(forward, backward), int(round(SPAN_S * fps)))
     window = int(round(LENGTH_WINDOW_S * fps))
-    frames = forward["frame"].to_numpy(int)
-    ids = forward["id"].to_numpy(int)
-    series = {int(i): (frames[ids == i], lengths[ids == i]) for i in np.unique(ids)}
-    label = {int(i): int(i) for i in np.unique(ids)}  # forward id -> output id
-    cuts: list[tuple[int, dict, list]] = []
+    decided = []
     for d in found:
         moves = exchange(d)
         t0, t1 = d[0][0], d[-1][0]
-        keep = length_mismatch(series, {f: f for f in moves}, t0, t1, window)
-        swap = length_mismatch(series, moves, t0, t1, window)
-        if not swap < keep - margin_mm:  # NaN: no lengths, the forward run stands
-            continue
+        before = (t0 - LENGTH_GAP_FRAMES - window, t0 - LENGTH_GAP_FRAMES)
+        after = (t1 + LENGTH_GAP_FRAMES, t1 + LENGTH_GAP_FRAMES + window)
+        keep = length_mismatch(series, {f: f for f in moves}, before, after)
+        swap = length_mismatch(series, moves, before, after)
+        if swap < keep - margin_mm:  # NaN: no lengths, the forward run stands
+            decided.append((t0, t1, moves))
+    out = relabel(forward, decided)
+    log.info(
+        "reconcile: %d disputes between the forward and backward runs, %d decided backward",
+        len(found),
+        len(decided),
+    )
+    return out, {"disputes": len(found), "exchanged": len(decided)}
+
+
+def contacts(
+    tracks: pd.DataFrame, contact_mm: float = CONTACT_MM, join: int = CONTACT_JOIN_FRAMES
+) -> list[tuple[int, int, int, int]]:
+    """Every contact of two tracks: a run of frames where they are within ``contact_mm``.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``frame, id, x, y, z`` (mm).
+    contact_mm : float
+    join : int
+        Runs of one pair at most this many frames apart are one contact.
+
+    Returns
+    -------
+    list of tuple
+        ``(first frame, last frame, id a, id b)`` with ``a < b``, in frame order.
+    """
+    ids = np.unique(tracks["id"].to_numpy(int))
+    frames = np.unique(tracks["frame"].to_numpy(int))
+    pos = np.full((len(frames), len(ids), 3), np.nan)
+    pos[
+        np.searchsorted(frames, tracks["frame"].to_numpy(int)),
+        np.searchsorted(ids, tracks["id"].to_numpy(int)),
+    ] = tracks[POSITIONS].to_numpy(float)
+    out = []
+    for a in range(len(ids)):
+        d = np.linalg.norm(pos[:, a + 1 :] - pos[:, a : a + 1], axis=-1)  # (frames, later ids)
+        for k in range(d.shape[1]):
+            close = np.flatnonzero(d[:, k] < contact_mm)  # NaN: not close
+            if not len(close):
+                continue
+            b = int(ids[a + 1 + k])
+            for run in np.split(close, np.flatnonzero(np.diff(frames[close]) > join) + 1):
+                out.append((int(frames[run[0]]), int(frames[run[-1]]), int(ids[a]), b))
+    return sorted(out)
+
+
+def check_contacts(
+    tracks: pd.DataFrame,
+    lengths: np.ndarray,
+    fps: float,
+    margin_mm: float = LENGTH_MARGIN_MM,
+    contact_mm: float = CONTACT_MM,
+) -> tuple[pd.DataFrame, dict]:
+    """The tracks exchanged back wherever two fish came out of a contact with each other's lengths.
+
+    At each contact of two tracks (:func:`contacts`), the median lengths over
+    ``LENGTH_WINDOW_S`` before and after it are compared; the windows stop at the pair's
+    previous and next contacts, so of several contacts of one pair the one where the
+    lengths change takes the exchange. The tracks are exchanged where that fits the
+    lengths better by more than ``margin_mm`` (summed over the two).
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``frame, id, x, y, z`` (mm), optionally ``restart``.
+    lengths : ndarray, shape (len(tracks),)
+        Body length at each row, mm; NaN where unknown.
+    fps : float
+        Frame rate, 1/s.
+    margin_mm : float
+    contact_mm : float
+
+    Returns
+    -------
+    DataFrame
+        ``tracks`` with ``id`` relabelled from each exchange on (``restart`` set where
+        a track takes the other's fish).
+    dict
+        ``contacts`` (found), ``exchanged`` (undone).
+    """
+    series = _series(tracks, lengths)
+    found = contacts(tracks, contact_mm)
+    window = int(round(LENGTH_WINDOW_S * fps))
+    gap = LENGTH_GAP_FRAMES
+    of_pair: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for t0, t1, a, b in found:
+        of_pair.setdefault((a, b), []).append((t0, t1))
+    decided = []
+    for t0, t1, a, b in found:
+        spans = of_pair[(a, b)]
+        lo = max([t0 - gap - window, *(e + gap for s, e in spans if e < t0)])
+        hi = min([t1 + gap + window, *(s - gap for s, e in spans if s > t1)])
+        before, after = (lo, t0 - gap), (t1 + gap, hi)
+        keep = length_mismatch(series, {a: a, b: b}, before, after)
+        swap = length_mismatch(series, {a: b, b: a}, before, after)
+        if swap < keep - margin_mm:  # NaN: no lengths, the tracks stand
+            decided.append((t0, t1, {a: b, b: a}))
+    out = relabel(tracks, decided)
+    log.info(
+        "reconcile: %d contacts of two tracks, %d exchanges undone by the body lengths",
+        len(found),
+        len(decided),
+    )
+    return out, {"contacts": len(found), "exchanged": len(decided)}
+
+
+def relabel(tracks: pd.DataFrame, decided: list[tuple[int, int, dict[int, int]]]) -> pd.DataFrame:
+    """The tracks with the fish exchanged between them at each decided event.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``frame, id, x, y, z`` (mm), optionally ``restart``.
+    decided : list of tuple
+        ``(first frame, last frame, moves)`` in frame order; ``moves`` maps a track id to
+        the track id that goes on with its fish after the event (ids of ``tracks``).
+
+    Returns
+    -------
+    DataFrame
+        ``tracks`` with ``id`` relabelled from the frame of each event where the tracks
+        concerned are nearest; there ``restart`` is set (the fish jumps from one track's
+        position to the other's: a new smoother segment).
+    """
+    frames = tracks["frame"].to_numpy(int)
+    ids = tracks["id"].to_numpy(int)
+    label = {int(i): int(i) for i in np.unique(ids)}  # track id -> output id
+    cuts: list[tuple[int, dict, list]] = []
+    for t0, t1, moves in decided:
         new = dict(label)
         for f, g in moves.items():
             new[g] = label[f]
         label = new
-        at = _cut_frame(forward, moves, t0 - HOLD_FRAMES, t1 + HOLD_FRAMES)
+        at = _cut_frame(tracks, moves, t0 - HOLD_FRAMES, t1 + HOLD_FRAMES)
         at = max(at, cuts[-1][0] + 1) if cuts else at
         cuts.append((at, label, [label[g] for g in moves.values()]))
-    out = forward.copy()
+    out = tracks.copy()
     relabelled = ids.copy()
     for k, (t, lab, _) in enumerate(cuts):
         t_next = cuts[k + 1][0] if k + 1 < len(cuts) else np.iinfo(np.int64).max
@@ -270,15 +407,9 @@ def reconcile(
         relabelled[sel] = [lab[i] for i in ids[sel]]
     out["id"] = relabelled
     if "restart" in out:
-        # the fish jump from one track's position to the other's there: a new segment
         for t, _, moved in cuts:
             for i in moved:
                 first = out.index[(out["id"] == i) & (out["frame"] >= t)]
                 if len(first):
                     out.loc[out.loc[first, "frame"].idxmin(), "restart"] = True
-    log.info(
-        "reconcile: %d disputes between the forward and backward runs, %d decided backward",
-        len(found),
-        len(cuts),
-    )
-    return out, {"disputes": len(found), "exchanged": len(cuts)}
+    return out

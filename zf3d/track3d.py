@@ -34,7 +34,7 @@ from zf3d.io.labels import LabelStore
 from zf3d.io.tables import COV_COLUMNS, covariance_columns
 from zf3d.kernels import ellipse_labels, shared_coverage
 from zf3d.progress import progress
-from zf3d.reconcile import reconcile
+from zf3d.reconcile import check_contacts, reconcile
 from zf3d.threads import prefetch
 from zf3d.track2d import systematic_resample, unit_disc_points
 
@@ -61,6 +61,8 @@ DEFAULTS = {
     "gate_mm": 5.0,  # a re-start pairs free foreground across the views within this ray distance
     # a second run backward in time; where the two disagree, body lengths decide
     "backward": True,
+    # every contact of two fish: exchanged back where they left it with each other's lengths
+    "contact_check": True,
 }
 _FLOOR = 1e-3  # share added before the power: no particle's weight is exactly 0
 COVER_SCALE = (1.2, 2.0)  # re-start: kept fish erase their bodies' ellipses this much larger
@@ -686,7 +688,9 @@ def track(
     positions (:func:`linked_points`, no identities). With ``backward`` (the default) the
     filters also run backward in time from the last frame, side by side with the forward
     run, and :func:`zf3d.reconcile.reconcile` undoes the forward run's exchanges that the
-    backward run and the body lengths agree on.
+    backward run and the body lengths agree on. With ``contact_check`` (the default),
+    :func:`zf3d.reconcile.check_contacts` then undoes the exchanges the lengths alone show
+    at contacts of two fish.
 
     Parameters
     ----------
@@ -730,43 +734,55 @@ def track(
         np.round(length, 1).tolist(),
     )
     backward = bool(p.pop("backward"))
+    check = bool(p.pop("contact_check"))
     seed = int(p.pop("seed"))
     pts = linked_points(fused, tracks2d)
     n_frames = min(len(s) for s in sources)
     frames = label_stream(sources, params2d, n_fish)
-    if backward and body_lengths(group, fused, tracks2d, fps)[1] is None:
-        log.info("track3d: no steady body lengths to reconcile a backward run with")
-        backward = False
+    if (backward or check) and body_lengths(group, fused, tracks2d, fps)[1] is None:
+        log.info("track3d: no steady body lengths to check identities with")
+        backward = check = False
     if not backward:
         # decoding and detection run ahead in a thread (OpenCV releases the GIL)
         frames = progress(prefetch(frames, PREFETCH_FRAMES), n_frames, "track3d", log)
         res = _timed(group, frames, start, velocity, length, width, p, seed, pts)
-        return view_ids(group, res, tracks2d, link_gate_px).assign(shared=False, reproj_px=np.nan)
-    # detection runs ahead into the store; the forward filter follows it, the backward
-    # filter starts from the last frame once every frame is in (numba, OpenCV and large
-    # numpy operations release the GIL: the two filters run side by side)
-    with LabelStore() as store, ThreadPoolExecutor(1, thread_name_prefix="zf3d") as pool:
-        store.fill(frames)
-        try:
-            sizes = (length, width)
-            back = pool.submit(_backward_run, group, store, fused, sizes, fps, p, seed, pts)
-            frames = progress(store.forward(), n_frames, "track3d", log)
-            res = _timed(group, frames, start, velocity, length, width, p, seed, pts)
-            run = back.result()
-        except BaseException:
-            store.stop()  # the backward filter too
-            raise
+    else:
+        # detection runs ahead into the store; the forward filter follows it, the backward
+        # filter starts from the last frame once every frame is in (numba, OpenCV and large
+        # numpy operations release the GIL: the two filters run side by side)
+        with LabelStore() as store, ThreadPoolExecutor(1, thread_name_prefix="zf3d") as pool:
+            store.fill(frames)
+            try:
+                sizes = (length, width)
+                back = pool.submit(_backward_run, group, store, fused, sizes, fps, p, seed, pts)
+                frames = progress(store.forward(), n_frames, "track3d", log)
+                res = _timed(group, frames, start, velocity, length, width, p, seed, pts)
+                run = back.result()
+            except BaseException:
+                store.stop()  # the backward filter too
+                raise
     res = view_ids(group, res, tracks2d, link_gate_px)
-    lengths, view = body_lengths(group, res, tracks2d, fps)
-    if view is not None:
-        res, info = reconcile(res, run, lengths, fps)
-        log.info(
-            "track3d: backward run: %d disputes with the forward run, %d exchanges undone "
-            "(lengths from view %s)",
-            info["disputes"],
-            info["exchanged"],
-            view,
-        )
+    if backward or check:
+        # the rows keep their order through both steps: one set of lengths serves
+        lengths, view = body_lengths(group, res, tracks2d, fps)
+        if view is not None and backward:
+            res, info = reconcile(res, run, lengths, fps)
+            log.info(
+                "track3d: backward run: %d disputes with the forward run, %d exchanges "
+                "undone (lengths from view %s)",
+                info["disputes"],
+                info["exchanged"],
+                view,
+            )
+        if view is not None and check:
+            res, info = check_contacts(res, lengths, fps)
+            log.info(
+                "track3d: contact check: %d contacts of two fish, %d exchanges undone "
+                "(lengths from view %s)",
+                info["contacts"],
+                info["exchanged"],
+                view,
+            )
     return res.assign(shared=False, reproj_px=np.nan)
 
 

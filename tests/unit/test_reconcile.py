@@ -1,4 +1,5 @@
-"""Forward and backward runs reconciled by body lengths (zf3d.reconcile), and the label store."""
+"""Identities checked by body lengths (zf3d.reconcile): forward against backward runs, and at
+every contact; the label store."""
 
 from __future__ import annotations
 
@@ -7,7 +8,14 @@ import pandas as pd
 import pytest
 
 from zf3d.io.labels import LabelStore
-from zf3d.reconcile import disputes, exchange, partner_changes, reconcile
+from zf3d.reconcile import (
+    check_contacts,
+    contacts,
+    disputes,
+    exchange,
+    partner_changes,
+    reconcile,
+)
 
 FPS = 30.0
 N = 300  # frames
@@ -113,8 +121,71 @@ def test_an_open_change_is_no_dispute():
     d = [(10, 0, 5, 6), (11, 1, 6, 7), (12, 2, 7, 5)]
     assert exchange(d) == {0: 2, 1: 0, 2: 1}
     assert disputes(d, span=60) == [d]
-    with pytest.raises(ValueError, match="3 lengths for 600 forward rows"):
+    with pytest.raises(ValueError, match="3 lengths for 600 track rows"):
         reconcile(_table(_two_fish()), _table(_two_fish()), np.zeros(3), FPS)
+
+
+def _three_meetings():
+    """Two fish swim side by side along x and touch (1 mm apart) at frames 50, 150 and 250,
+    30 mm apart in y between: (N, 2, 3) mm."""
+    t = np.arange(N, dtype=float)
+    pos = np.zeros((N, 2, 3))
+    pos[:, :, 0] = t[:, None]
+    pos[:, 1, 1] = 1.0 + 30.0 * np.abs(np.sin(np.pi * (t - 50.0) / 100.0))
+    pos[:, :, 2] = 100.0
+    return pos
+
+
+def test_the_contacts_of_two_tracks_are_found_and_joined():
+    pos = _three_meetings()
+    found = contacts(_table(pos))
+    assert [(a, b) for _, _, a, b in found] == [(0, 1)] * 3
+    for (t0, t1, _, _), meet in zip(found, (50, 150, 250), strict=True):
+        assert t0 <= meet <= t1 and t1 - t0 < 25
+    # runs of one pair within the join are one contact; missing rows are no contact
+    assert len(contacts(_table(pos), join=100)) == 1
+    gone = _table(pos)
+    gone.loc[gone["frame"].between(140, 160) & (gone["id"] == 1), ["x", "y", "z"]] = np.nan
+    assert len(contacts(gone)) == 2
+
+
+def test_an_exchange_at_a_contact_is_undone_where_the_lengths_show_it():
+    pos = _two_fish()
+    swapped = _table(pos, swap_at=MEET + 1).assign(restart=False)
+    out, info = check_contacts(swapped, _lengths(swapped, pos, [30.0, 36.0]), FPS)
+    assert info == {"contacts": 1, "exchanged": 1}
+    fish = _fish_of(out, pos)
+    for i in (0, 1):
+        assert len(set(fish[out["id"].to_numpy() == i])) == 1
+    pd.testing.assert_frame_equal(out[["frame", "x", "y", "z"]], swapped[["frame", "x", "y", "z"]])
+    marked = out[out["restart"]]
+    assert sorted(marked["id"]) == [0, 1] and (abs(marked["frame"] - MEET) <= 1).all()
+    # tracks that kept their fish, lengths too close to tell, no lengths: nothing changes
+    kept = _table(pos)
+    for table, lengths in (
+        (kept, _lengths(kept, pos, [30.0, 36.0])),
+        (swapped, _lengths(swapped, pos, [33.0, 33.4])),
+        (swapped, np.full(len(swapped), np.nan)),
+    ):
+        out, info = check_contacts(table, lengths, FPS)
+        assert info == {"contacts": 1, "exchanged": 0}
+        pd.testing.assert_frame_equal(out, table)
+
+
+def test_of_several_contacts_of_a_pair_the_one_where_the_lengths_change_is_undone():
+    pos = _three_meetings()
+    swapped = _table(pos, swap_at=151)  # exchanged at the second contact only
+    lengths = _lengths(swapped, pos, [30.0, 34.0])
+    out, info = check_contacts(swapped, lengths, FPS)
+    assert info == {"contacts": 3, "exchanged": 1}
+    fish = _fish_of(out, pos)
+    for i in (0, 1):
+        assert len(set(fish[out["id"].to_numpy() == i])) == 1
+    # the windows stop at the pair's other contacts: with 4 s windows of 300 frames the
+    # first and last contacts still see no change of lengths
+    assert check_contacts(swapped, lengths, FPS * 2.5)[1]["exchanged"] == 1
+    with pytest.raises(ValueError, match="2 lengths for 600 track rows"):
+        check_contacts(swapped, np.zeros(2), FPS)
 
 
 def test_the_label_store_gives_the_frames_in_order_and_back_last_first():
