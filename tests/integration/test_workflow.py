@@ -236,6 +236,7 @@ def test_fuse3d_method_auto_runs_track3d_and_link_reruns_only_fuse3d(stereo_run,
     log = (out / "logs" / "fuse3d.log").read_text()
     assert "track3d:" in log
     assert "track3d: backward run:" in log  # the second pass, reconciled by body lengths
+    assert "track3d: contact check:" in log  # every contact checked by body lengths
     t3 = pd.read_csv(out / "tracks3d.csv")
     assert sorted(t3["id"].unique()) == [0, 1, 2]
     assert (t3["sigma_mm"] > 0).all() and t3["reproj_px"].isna().all()

@@ -160,6 +160,7 @@ def test_an_exchange_at_a_contact_is_undone_where_the_lengths_show_it():
     pd.testing.assert_frame_equal(out[["frame", "x", "y", "z"]], swapped[["frame", "x", "y", "z"]])
     marked = out[out["restart"]]
     assert sorted(marked["id"]) == [0, 1] and (abs(marked["frame"] - MEET) <= 1).all()
+    assert check_contacts(out, _lengths(out, pos, [30.0, 36.0]), FPS)[1]["exchanged"] == 0
     # tracks that kept their fish, lengths too close to tell, no lengths: nothing changes
     kept = _table(pos)
     for table, lengths in (
