@@ -19,13 +19,9 @@ Pure pandas / numpy: track tables in, the forward table relabelled out.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
-
-log = logging.getLogger(__name__)
 
 MATCH_MM = 10.0  # a forward and a backward track this close are on the same fish, mm
 HOLD_FRAMES = 5  # a new partner counts once the two tracks stay paired this long
@@ -192,6 +188,14 @@ def length_mismatch(
     return total
 
 
+def _lengths_say_exchanged(series, moves: dict, before, after, margin_mm: float) -> bool:
+    """Whether the lengths fit ``moves`` better than no exchange, by more than ``margin_mm``
+    (:func:`length_mismatch`); False where some length is missing."""
+    keep = length_mismatch(series, {f: f for f in moves}, before, after)
+    swap = length_mismatch(series, moves, before, after)
+    return bool(swap < keep - margin_mm)  # NaN compares False
+
+
 def _series(tracks: pd.DataFrame, lengths: np.ndarray) -> dict:
     lengths = np.asarray(lengths, float)
     if len(lengths) != len(tracks):
@@ -258,17 +262,9 @@ def reconcile(
         t0, t1 = d[0][0], d[-1][0]
         before = (t0 - LENGTH_GAP_FRAMES - window, t0 - LENGTH_GAP_FRAMES)
         after = (t1 + LENGTH_GAP_FRAMES, t1 + LENGTH_GAP_FRAMES + window)
-        keep = length_mismatch(series, {f: f for f in moves}, before, after)
-        swap = length_mismatch(series, moves, before, after)
-        if swap < keep - margin_mm:  # NaN: no lengths, the forward run stands
+        if _lengths_say_exchanged(series, moves, before, after, margin_mm):
             decided.append((t0, t1, moves))
-    out = relabel(forward, decided)
-    log.info(
-        "reconcile: %d disputes between the forward and backward runs, %d decided backward",
-        len(found),
-        len(decided),
-    )
-    return out, {"disputes": len(found), "exchanged": len(decided)}
+    return relabel(forward, decided), {"disputes": len(found), "exchanged": len(decided)}
 
 
 def contacts(
@@ -356,17 +352,9 @@ def check_contacts(
         lo = max([t0 - gap - window, *(e + gap for s, e in spans if e < t0)])
         hi = min([t1 + gap + window, *(s - gap for s, e in spans if s > t1)])
         before, after = (lo, t0 - gap), (t1 + gap, hi)
-        keep = length_mismatch(series, {a: a, b: b}, before, after)
-        swap = length_mismatch(series, {a: b, b: a}, before, after)
-        if swap < keep - margin_mm:  # NaN: no lengths, the tracks stand
+        if _lengths_say_exchanged(series, {a: b, b: a}, before, after, margin_mm):
             decided.append((t0, t1, {a: b, b: a}))
-    out = relabel(tracks, decided)
-    log.info(
-        "reconcile: %d contacts of two tracks, %d exchanges undone by the body lengths",
-        len(found),
-        len(decided),
-    )
-    return out, {"contacts": len(found), "exchanged": len(decided)}
+    return relabel(tracks, decided), {"contacts": len(found), "exchanged": len(decided)}
 
 
 def relabel(tracks: pd.DataFrame, decided: list[tuple[int, int, dict[int, int]]]) -> pd.DataFrame:
