@@ -55,7 +55,7 @@ DEFAULTS = {
     "burst_mm": 1.5,  # ... by |N(0, this)| mm/frame^2
     "sigma_heading_rad": 0.15,  # body direction random walk, rad per frame
     "points": 48,  # sample points per ellipse
-    "lost_cover": 0.2,  # a fish covering less than this share in a view is lost ...
+    "lost_cover": 0.3,  # a fish covering less than this share in a view is lost ...
     "lost_frames": 3,  # ... after this many frames in a row
     "duplicate_mm": 2.0,  # the lighter of two fish this close is lost
     "gate_mm": 5.0,  # a re-start pairs free foreground across the views within this ray distance
