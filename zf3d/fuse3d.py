@@ -35,10 +35,13 @@ keep separate particle-filter estimates). Identities live in 3D:
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from zf3d.camera import CameraGroup, closest_point_to_rays, ray_distance, triangulate_rays
@@ -79,6 +82,7 @@ DEFAULTS = {
         "accel_sigma_mm_s2": 3000.0,
         "fit_noise": True,
         "shared_scale": 16.0,
+        "joint": True,
         "robust": "huber",
         "robust_k": 1.345,
         "fixed_lag_s": 0.0,
@@ -111,6 +115,7 @@ LENGTH_MIN_ROWS = 50  # body_lengths: a view needs this many lengths to be judge
 LENGTH_DIR_S = 0.1  # body_lengths: the body's direction from the motion over +- this, s
 LENGTH_MIN_SPEED_MM_S = 15.0  # ... where the fish swam at least this fast, mm/s
 LENGTH_MIN_FORESHORTENING = 0.7  # ... and the body is seen at least this side-on (sin)
+RAY_MAX_SHARE = 3  # smoother: a shared detection's ray ties at most this many fish
 SINGLE_VIEW_ALONG_MM = 100.0  # std along the ray of a single-view measurement: uninformative
 
 
@@ -393,7 +398,8 @@ def link3d(
         The accepted measurement per frame and 3D id: ``frame, id, x, y, z`` (mm),
         ``cov_xx ... cov_zz`` (mm^2), ``n_views`` (1 = a ray measurement), ``reproj_px``
         (mean over the views used), ``shared`` (one of its candidates explains another track
-        in that frame: merged fish), ``id_<view>`` (2D id used in each view, -1 if none).
+        in that frame: merged fish), ``id_<view>`` (2D id used in each view, -1 if none),
+        ``u_<view>, v_<view>`` (the candidate's pixel in each view, px, NaN if none).
     """
     p = with_defaults(params)
     names = group.names
@@ -645,8 +651,13 @@ def link3d(
         n = key.groupby(["f", "c"])["c"].transform("size").to_numpy()
         shared |= (cand[:, v] >= 0) & (n > 1)
     out["shared"] = shared
+    fi = np.searchsorted(frames, out["frame"].to_numpy())
     for v, (name, vw) in enumerate(zip(names, views, strict=True)):
-        out[f"id_{name}"] = np.where(cand[:, v] >= 0, vw.ids[np.maximum(cand[:, v], 0)], -1)
+        has = cand[:, v] >= 0
+        out[f"id_{name}"] = np.where(has, vw.ids[np.maximum(cand[:, v], 0)], -1)
+        # the candidate's pixel: tracks that share a detection share it (smooth_tracks)
+        uv = np.where(has[:, None], vw.xy[fi, np.maximum(cand[:, v], 0)], np.nan)
+        out[f"u_{name}"], out[f"v_{name}"] = uv[:, 0], uv[:, 1]
     return out.sort_values(["frame", "id"]).reset_index(drop=True)
 
 
@@ -1210,7 +1221,7 @@ def fuse(
     if p["relink"]:
         cams = group if p["appearance"] else None
         linked = relink(linked, tracks, p["shadow_mm"], p["max_gap_frames"], cams, fps)
-    res = smooth_tracks(linked, fps, p)
+    res = smooth_tracks(linked, fps, p, group)
     if method == "track3d":
         from zf3d import track3d
 
@@ -1261,13 +1272,109 @@ def resolve_method(method: str, videos: bool) -> str:
     return method
 
 
-def smooth_tracks(linked: pd.DataFrame, fps: float, params: dict | None = None) -> pd.DataFrame:
-    """Every 3D track smoothed with :func:`zf3d.smooth.smooth_track` (GTSAM).
+def _shared_rays(
+    group: CameraGroup, linked: pd.DataFrame, seg: np.ndarray, k: np.ndarray, p: dict
+) -> tuple[list, np.ndarray]:
+    """The detections that several tracks share, as rays through the mean of their fish.
+
+    A detection taken by several tracks in one frame (``u_<view>, v_<view>`` equal) is the
+    centre of their merged blob. Each row that shares one is carried by rays instead of
+    its triangulated point: the shared detection's ray passes through the mean of the
+    sharing fish (``sigma_merged_px`` across it, as link3d locates a merged fish), the
+    row's own detections' rays through its fish (``sigma_isolated_px``).
+
+    Parameters
+    ----------
+    group : CameraGroup
+    linked : DataFrame
+        :func:`link3d`'s rows (after any relink), ``u_<view>, v_<view>`` included.
+    seg, k : ndarray, shape (len(linked),), int
+        Each row's segment and its index within the segment.
+    p : dict
+        The ``fuse3d`` section.
+
+    Returns
+    -------
+    rays : list of tuple
+        ``(segments, RayObservation)``; the observation's members are ``(segment, k)``.
+    joint : ndarray, shape (len(linked),), bool
+        Rows carried by rays.
+    """
+    from zf3d.smooth import RayObservation
+
+    frame = linked["frame"].to_numpy()
+    pts = linked[["x", "y", "z"]].to_numpy(float)
+    per_view = []
+    joint = np.zeros(len(linked), bool)
+    own = np.zeros(len(linked), bool)
+    too_many = np.zeros(len(linked), bool)
+    for cam in group.cameras:
+        cols = [f"u_{cam.name}", f"v_{cam.name}"]
+        if not set(cols) <= set(linked.columns):
+            return [], joint
+        uv = linked[cols].to_numpy(float)
+        has = np.isfinite(uv).all(axis=1)
+        key = pd.DataFrame({"f": frame, "u": uv[:, 0], "v": uv[:, 1]})[has]
+        det = np.full(len(linked), -1)
+        det[has] = key.groupby(["f", "u", "v"], sort=False).ngroup().to_numpy()
+        n = np.where(has, np.bincount(det[has], minlength=1)[np.maximum(det, 0)], 0)
+        joint |= n > 1
+        own |= n == 1
+        too_many |= n > RAY_MAX_SHARE
+        per_view.append((cam, uv, has, det, n > 1))
+    # Rays carry a row that shares a detection and has one of its own. Shared in every
+    # view, the tracks are merged fish or two tracks on one fish; the motion could not
+    # tell them apart: such rows (and a detection shared by more fish than a ray factor
+    # takes) keep their triangulated point, and so do the rows sharing a detection with
+    # them, until every shared detection's fish are all carried by rays or none.
+    joint &= own & ~too_many
+    changed = True
+    while changed:
+        before = joint.copy()
+        for *_, det, shared in per_view:
+            joint &= ~(np.isin(det, det[shared & ~joint]) & shared)
+        changed = bool((before != joint).any())
+    rays = []
+    for cam, uv, has, det, shared in per_view:
+        shared = shared & joint
+        own = joint & has & ~shared
+        rows = np.flatnonzero(shared | own)
+        if not rows.size:
+            continue
+        # one observation per detection: the shared ones once, with all their rows
+        order = rows[np.argsort(det[rows], kind="stable")]
+        starts = np.flatnonzero(np.r_[True, np.diff(det[order]) != 0])
+        firsts = order[starts]
+        o, d = cam.rays(uv[firsts])
+        for j, members in enumerate(np.split(order, starts[1:])):
+            if not np.isfinite(o[j]).all():
+                continue  # the ray misses the interface: the triangulated point stays
+            centre = pts[members].mean(axis=0)
+            depth = max(float(np.linalg.norm(centre - cam.center)), 1.0)
+            sig_px = p["sigma_merged_px"] if len(members) > 1 else p["sigma_isolated_px"]
+            obs = RayObservation(
+                [(int(seg[m]), int(k[m])) for m in members],
+                o[j],
+                d[j],
+                sig_px * depth / cam.K[0, 0],
+            )
+            rays.append((np.unique(seg[members]), obs))
+    return rays, joint
+
+
+def smooth_tracks(
+    linked: pd.DataFrame, fps: float, params: dict | None = None, group: CameraGroup | None = None
+) -> pd.DataFrame:
+    """Every 3D track smoothed with :func:`zf3d.smooth.smooth_joint` (GTSAM).
 
     One smoothing run per segment: a track lost for longer than ``max_gap_frames`` is not
     bridged across its gap. With ``smoother.fit_noise``, the white-noise acceleration and a
     measurement-covariance scale are fitted to the measurements first
-    (:func:`zf3d.kalman.fit_noise`).
+    (:func:`zf3d.kalman.fit_noise`). With ``group`` (and ``smoother.joint``), segments that
+    share a detection (fish merged in one view) are smoothed together: the shared
+    detection's ray passes through the mean of their fish (:func:`_shared_rays`), so a
+    merge in one view leaves each fish where the other view and the motion put it instead
+    of both at the blob's centre.
 
     Parameters
     ----------
@@ -1286,19 +1393,20 @@ def smooth_tracks(linked: pd.DataFrame, fps: float, params: dict | None = None) 
     DataFrame
         As :func:`fuse` returns; ``attrs["smoother"]`` holds the noise used.
     """
-    from zf3d.smooth import smooth_track, smooth_track_fixed_lag  # the only gtsam user
+    from zf3d.smooth import smooth_joint, smooth_track_fixed_lag  # the only gtsam user
 
     p = with_defaults(params)
     out = []
     sm = p["smoother"]
     # One smoothing run per segment: a track lost for longer than max_gap_frames is not
     # bridged across its gap.
-    linked = linked.sort_values(["id", "frame"])
+    linked = linked.sort_values(["id", "frame"]).reset_index(drop=True)
     new_seg = (linked["id"].diff() != 0) | (linked["frame"].diff() > p["max_gap_frames"] + 1)
     if "restart" in linked:  # a track that re-started elsewhere jumps
         new_seg |= linked["restart"].eq(True)
+    seg_of_row = new_seg.cumsum().to_numpy() - 1
     segments = []
-    for _, g in linked.groupby(new_seg.cumsum()):
+    for _, g in linked.groupby(seg_of_row):
         frames = np.arange(g["frame"].min(), g["frame"].max() + 1)
         dense = g.set_index("frame").reindex(frames)
         cov = covariance_matrices(dense)
@@ -1330,24 +1438,67 @@ def smooth_tracks(linked: pd.DataFrame, fps: float, params: dict | None = None) 
             accel,
             scale,
         )
-    for fid, frames, dense, meas_cov in tqdm(segments, desc="smooth", unit="segment", leave=False):
-        meas = dense[["x", "y", "z"]].to_numpy(float)
-        if sm["enabled"]:
-            kw = {
-                "covariances": scale * meas_cov,
-                "measurement_sigma_mm": sm["measurement_sigma_mm"],
-                "accel_sigma_mm_s2": accel,
-                "robust": sm["robust"],
-                "robust_k": sm["robust_k"],
-            }
-            if sm["fixed_lag_s"] > 0:  # streaming: each frame final after the lag
-                res = smooth_track_fixed_lag(meas, fps, sm["fixed_lag_s"], **kw)
-            else:
-                res = smooth_track(meas, fps, **kw)
-            pos, vel, cov = res.positions, res.velocities, res.covariances
-        else:  # the triangulated points, with their triangulation covariance
-            pos, cov = meas, covariance_matrices(dense)
-            vel = np.gradient(meas, 1.0 / fps, axis=0) if len(meas) > 1 else np.zeros_like(meas)
+    # Segments tied by shared detections are smoothed as one graph (batch mode only).
+    rays, joint = [], np.zeros(len(linked), bool)
+    if group is not None and sm["enabled"] and sm["joint"] and sm["fixed_lag_s"] <= 0:
+        k_of_row = (
+            linked["frame"].to_numpy() - np.array([f[0] for _, f, _, _ in segments])[seg_of_row]
+        )
+        rays, joint = _shared_rays(group, linked, seg_of_row, k_of_row, p)
+        for r in np.flatnonzero(joint):
+            # the rays carry the row; its triangulated point only anchors it, weakly
+            segments[seg_of_row[r]][3][k_of_row[r]] = np.eye(3) * SINGLE_VIEW_ALONG_MM**2 / scale
+    # segments that share a detection: one graph
+    ties = np.array([(s[0], t) for s, _ in rays for t in s[1:]], int).reshape(-1, 2)
+    tied = coo_matrix((np.ones(len(ties)), (ties[:, 0], ties[:, 1])), (len(segments),) * 2)
+    _, roots = connected_components(tied, directed=False)
+    if rays:
+        ray_roots = roots[[int(s[0]) for s, _ in rays]]
+        log.info(
+            "smoother: %d rows share a detection with another track and are carried by "
+            "rays; %d segments smoothed together in %d groups",
+            int(joint.sum()),
+            int(np.isin(roots, ray_roots).sum()),
+            len(np.unique(ray_roots)),
+        )
+    results: dict[int, tuple] = {}
+    for r0 in tqdm(np.unique(roots), desc="smooth", unit="group", leave=False):
+        members = np.flatnonzero(roots == r0)
+        dense_m = [segments[a][2] for a in members]
+        meas = [d[["x", "y", "z"]].to_numpy(float) for d in dense_m]
+        if not sm["enabled"]:  # the triangulated points, with their triangulation covariance
+            for a, m, d in zip(members, meas, dense_m, strict=True):
+                vel = np.gradient(m, 1.0 / fps, axis=0) if len(m) > 1 else np.zeros_like(m)
+                results[a] = (m, vel, covariance_matrices(d))
+            continue
+        kw = {
+            "measurement_sigma_mm": sm["measurement_sigma_mm"],
+            "accel_sigma_mm_s2": accel,
+            "robust": sm["robust"],
+            "robust_k": sm["robust_k"],
+        }
+        covs = [scale * segments[a][3] for a in members]
+        if sm["fixed_lag_s"] > 0:  # streaming: each frame final after the lag
+            res = [
+                smooth_track_fixed_lag(m, fps, sm["fixed_lag_s"], covariances=c, **kw)
+                for m, c in zip(meas, covs, strict=True)
+            ]
+        else:
+            local = {int(a): i for i, a in enumerate(members)}
+            obs = [
+                replace(
+                    o,
+                    members=[(local[a], kk) for a, kk in o.members],
+                    sigma_mm=o.sigma_mm * np.sqrt(scale),
+                )
+                for segs, o in rays
+                if int(segs[0]) in local
+            ]
+            res = smooth_joint(meas, fps, covariances=covs, rays=obs, **kw)
+        for a, rr in zip(members, res, strict=True):
+            results[a] = (rr.positions, rr.velocities, rr.covariances)
+    for a, (fid, frames, dense, _) in enumerate(segments):
+        pos, vel, cov = results[a]
         df = pd.DataFrame(
             {
                 "frame": frames,

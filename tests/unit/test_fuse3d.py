@@ -283,6 +283,36 @@ def test_one_detection_standing_for_two_fish_measures_both(stereo_group):
     assert m["num_switches"] == 0 and m["mota"] > 0.97
 
 
+def test_fish_merged_in_one_view_are_smoothed_around_their_blob(stereo_group):
+    # Two fish cross 8 mm apart in y, wobbling in y together; the top view sees one blob
+    # for 20 frames. The blob's centre fixes their mean y, the motion their spread.
+    t = np.arange(80, dtype=float)
+    a = np.stack([-40 + 1.0 * t, 10 * np.sin(t / 4), 560 + 0 * t], axis=1)
+    b = np.stack([40 - 1.0 * t, 8.0 + 10 * np.sin(t / 4), 575 + 0 * t], axis=1)
+    paths = {0: a, 1: b}
+    merged = range(30, 50)
+    det = _points_to_detections(stereo_group, paths, {("top", "merge"): merged})
+    linked = link3d(stereo_group, det, n_fish=2, fps=30.0)
+    # each row carries the pixels it used: the shared detection's are the blob's
+    for v in stereo_group.names:
+        used = linked[np.isfinite(linked[f"u_{v}"])]
+        pixels = set(zip(det[v]["frame"], det[v]["x"], det[v]["y"], strict=True))
+        rows = zip(used["frame"], used[f"u_{v}"], used[f"v_{v}"], strict=True)
+        assert len(used) > 100 and all(r in pixels for r in rows)
+    blob = linked[linked["frame"].isin(merged)]
+    assert (blob.groupby("frame")["u_top"].nunique() == 1).all()
+    err = {}
+    for joint in (True, False):
+        res = fuse(stereo_group, det, 2, 30.0, {"smoother": {"joint": joint}})
+        inside = res[res["frame"].isin(merged)]
+        xyz, f = inside[["x", "y", "z"]].to_numpy(), inside["frame"].to_numpy()
+        err[joint] = np.minimum(
+            np.linalg.norm(xyz - a[f], axis=1), np.linalg.norm(xyz - b[f], axis=1)
+        )
+    assert np.median(err[True]) < 2.0 and err[True].max() < 5.0
+    assert np.median(err[True]) < 0.6 * np.median(err[False])
+
+
 def test_a_shadow_track_leaves_its_neighbour_for_the_untracked_fish(stereo_group):
     t = np.arange(70, dtype=float)
     a = np.stack([0.0 * t, 0.0 * t, 560 + 0 * t], axis=1)  # fish a stays put

@@ -88,3 +88,80 @@ def test_covariances_are_the_marginals_and_keep_the_measurement_shape():
     # Without marginals the covariances are NaN, and so is sigma.
     none = smooth_track(meas, 30.0, covariance=False)
     assert np.isnan(none.covariances).all() and np.isnan(none.sigma).all()
+
+
+def _merged_pair(n=90, merge=range(35, 60), seed=0):
+    """Two fish 8 mm apart in z, swimming side by side with a common wobble in z.
+
+    Returns the truths (2, n, 3), noisy points (NaN inside ``merge``) and, inside the merge,
+    each fish's own ray along z (a top view: x, y) and one shared ray along y through the
+    pair's mean (a front view that sees one blob: mean x, mean z).
+    """
+    from zf3d.smooth import RayObservation
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 30.0
+    base = np.column_stack([40 * np.sin(t), 10 * t, 6 * np.sin(4 * t)])
+    truth = np.stack([base, base + [0.0, 3.0, 8.0]])
+    pts = truth + rng.normal(0, 0.3, truth.shape)
+    pts[:, list(merge)] = np.nan
+    own, shared = [], []
+    for k in merge:
+        for i in range(2):
+            own.append(
+                RayObservation([(i, k)], truth[i, k] - [0, 0, 50], np.array([0, 0, 1.0]), 0.3)
+            )
+        mean = truth[:, k].mean(axis=0)
+        shared.append(
+            RayObservation([(0, k), (1, k)], mean - [0, 50, 0], np.array([0, 1.0, 0]), 0.3)
+        )
+    return truth, pts, own, shared
+
+
+def test_joint_smoothing_of_unrelated_tracks_is_smoothing_each():
+    from zf3d.smooth import smooth_joint
+
+    truth, pts, _, _ = _merged_pair(merge=range(0))
+    joint = smooth_joint(list(pts), 30.0, accel_sigma_mm_s2=500.0)
+    for i in range(2):
+        alone = smooth_track(pts[i], 30.0, accel_sigma_mm_s2=500.0)
+        np.testing.assert_allclose(joint[i].positions, alone.positions, atol=1e-9)
+        np.testing.assert_allclose(joint[i].covariances, alone.covariances, atol=1e-9)
+
+
+def test_a_shared_detection_places_the_pair_and_the_motion_spreads_it():
+    from dataclasses import replace
+
+    from zf3d.smooth import smooth_joint
+
+    merge = range(35, 60)
+    truth, pts, own, shared = _merged_pair(merge=merge)
+    res = smooth_joint(list(pts), 30.0, rays=own + shared, accel_sigma_mm_s2=500.0)
+    err = np.array([np.abs(r.positions[merge, 2] - truth[i, merge, 2]) for i, r in enumerate(res)])
+    # the blob's centre fixes the pair's mean z, the motion through the merge their 8 mm
+    assert err.max() < 1.0
+    # The same detection taken as each fish's own measurement puts both at the centre.
+    alone = [replace(o, members=[m]) for o in shared for m in o.members]
+    naive = smooth_joint(list(pts), 30.0, rays=own + alone, accel_sigma_mm_s2=500.0)
+    err_naive = np.array(
+        [np.abs(r.positions[merge, 2] - truth[i, merge, 2]) for i, r in enumerate(naive)]
+    )
+    assert np.median(err_naive) > 3.0 and np.median(err) < 0.2 * np.median(err_naive)
+
+
+def test_a_detection_that_is_not_the_fish_pulls_little():
+    from zf3d.smooth import RayObservation, smooth_joint
+
+    truth, pts, _, _ = _merged_pair(merge=range(0))
+    k = 45
+    pts[0, k] = np.nan
+    # its own detection in one view, and in the other a detection 15 mm away (another fish)
+    rays = [
+        RayObservation([(0, k)], truth[0, k] - [0, 0, 50], np.array([0, 0, 1.0]), 0.3),
+        RayObservation([(0, k)], truth[0, k] + [0, -50, 15], np.array([0, 1.0, 0]), 0.3),
+    ]
+    e = {}
+    for robust in ("huber", "none"):
+        r = smooth_joint([pts[0]], 30.0, rays=rays, robust=robust, accel_sigma_mm_s2=500.0)[0]
+        e[robust] = np.linalg.norm(r.positions[k] - truth[0, k])
+    assert e["huber"] < 0.3 * e["none"]
