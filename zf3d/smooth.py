@@ -154,8 +154,17 @@ def _ray_factor(keys: list[int], obs: RayObservation, at: np.ndarray, sigma_mm: 
     return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*terms, b, noise), point)
 
 
-def smooth_track(points: np.ndarray, fps: float, **kwargs) -> SmoothResult:
-    """Smooth one fish's triangulated points: :func:`smooth_joint` for one track.
+def smooth_track(
+    points: np.ndarray,
+    fps: float,
+    covariances: np.ndarray | None = None,
+    measurement_sigma_mm: float = 1.0,
+    accel_sigma_mm_s2: float = 3000.0,
+    robust: str = "huber",
+    robust_k: float = 1.345,
+    covariance: bool = True,
+) -> SmoothResult:
+    """Smooth one fish's triangulated points (:func:`smooth_joint` for one track).
 
     Parameters
     ----------
@@ -164,11 +173,22 @@ def smooth_track(points: np.ndarray, fps: float, **kwargs) -> SmoothResult:
         motion prior bridges. At least one row must be finite.
     fps : float
         Frame rate, 1/s.
-    **kwargs
-        As :func:`smooth_joint`; ``covariances`` shape (n_frames, 3, 3).
+    covariances : ndarray, shape (n_frames, 3, 3), optional
+        Covariance of each triangulated point, mm^2; rows that are not finite fall back to
+        ``measurement_sigma_mm``.
+    measurement_sigma_mm, accel_sigma_mm_s2, robust, robust_k, covariance
+        As :func:`smooth_joint`.
     """
-    cov = kwargs.pop("covariances", None)
-    return smooth_joint([points], fps, covariances=None if cov is None else [cov], **kwargs)[0]
+    return smooth_joint(
+        [points],
+        fps,
+        None if covariances is None else [covariances],
+        measurement_sigma_mm=measurement_sigma_mm,
+        accel_sigma_mm_s2=accel_sigma_mm_s2,
+        robust=robust,
+        robust_k=robust_k,
+        covariance=covariance,
+    )[0]
 
 
 def smooth_joint(
