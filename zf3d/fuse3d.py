@@ -69,7 +69,7 @@ DEFAULTS = {
     "repair_margin": 10.0,
     "max_gap_frames": 15,
     "innovation_gate": 25.0,
-    "single_view": False,
+    "single_view": "auto",
     "max_speed_mm_s": 200.0,
     "sigma_isolated_px": 1.0,
     "sigma_merged_px": 8.0,
@@ -374,8 +374,10 @@ def link3d(
     with a bonus for the candidate that continues the track's 2D identity in that view.
     The assigned candidates are triangulated (:func:`weighted_points`) and the point is
     accepted when it agrees with the prediction (innovation below ``innovation_gate``);
-    otherwise the single view that agrees best gives a ray measurement, so one view that
-    lost or swapped a fish does not stop the track. Tracks without a measurement for
+    otherwise (``single_view``: ``auto`` for views of detections without 2D identities,
+    or true / false for every view) the single view that agrees best gives a ray
+    measurement, from a candidate no other track explains, so one view that lost a fish
+    does not stop the track. Tracks without a measurement for
     ``max_gap_frames`` are lost and re-start from the pairings of the candidates left over
     (:func:`associate`).
 
@@ -425,6 +427,14 @@ def link3d(
         if at is None:
             stored[k] = len(rows["frame"]) - 1
 
+    # Rays from detections (auto): where a fish is missing in one view, its detection in
+    # the other is its own. Not from 2D tracks, which hold every fish in every view: there
+    # the views disagree because one swapped, and a ray follows either side (the long
+    # synthetic recording, 12 runs: 3D IDF1 -0.021)
+    sv = p["single_view"]
+    if sv not in (True, False, "auto"):
+        raise Zf3dError(f"fuse3d.single_view: {sv!r}; use auto, true or false")
+    ray_views = np.array([sv is True or (sv == "auto" and not vw.linked) for vw in views])
     # the pairing gate needs to know which fish are alone: linked 2D tracks with blob counts
     gate_pairs = p["pairing_gate"] > 0 and all(vw.linked and vw.counted for vw in views)
     if gate_pairs:
@@ -557,27 +567,38 @@ def link3d(
                 store(
                     int(f), int(k), hyp_pts[h], hyp_cov[h], float(np.nanmean(hyp_rep[:, h])), cand
                 )
-            if p["single_view"]:  # one view alone (a ray) for tracks the pairs did not fit
+            if any(ray_views):  # one view alone (a ray) for tracks the pairs did not fit
+                rays = {}  # (track index, view): (innovation, z, R)
                 for a in np.flatnonzero(~updated):
-                    k, tries = active[a], []
-                    for v in np.flatnonzero(assign[a] >= 0):
-                        if used[v][assign[a, v]] >= cap[v][assign[a, v]]:
+                    for v in np.flatnonzero((assign[a] >= 0) & ray_views):
+                        if used[v][assign[a, v]]:
+                            # a detection another track explains: along its ray, the track
+                            # drifts to wherever the motion puts it (3D-ZeF 02, seed 2: 78 mm)
                             continue
                         z, R = _ray_measurement(
-                            group.cameras[v], pix[v, a], mer[v, a], kf.x[k, :3], p
+                            group.cameras[v], pix[v, a], mer[v, a], kf.x[active[a], :3], p
                         )
-                        g = kf.innovation(k, z, R)
+                        g = kf.innovation(active[a], z, R)
                         if g <= p["innovation_gate"]:
-                            tries.append((g, v, z, R))
-                    if tries:
-                        _, v, z, R = min(tries, key=lambda t: t[0])
-                        cand = np.full(V, -1)
-                        cand[v] = assign[a, v]
-                        kf.update(k, z, R)
-                        last[k], last_cand[k] = fi, cand
-                        used[v][cand[v]] += 1
-                        updated[a] = True
-                        store(int(f), int(k), z, R, 0.0, cand)
+                            rays[a, v] = (g, z, R)
+                # tracks that want one detection take the rays by assignment on the innovation
+                tr = sorted({a for a, _ in rays})
+                keys = sorted({(v, assign[a, v]) for a, v in rays})
+                cost = np.full((len(tr), len(keys)), _BIG)
+                for (a, v), (g, _, _) in rays.items():
+                    cost[tr.index(a), keys.index((v, assign[a, v]))] = g
+                for i, j in zip(*linear_sum_assignment(cost), strict=True):
+                    if cost[i, j] >= _BIG:
+                        continue
+                    a, (v, c) = tr[i], keys[j]
+                    _, z, R = rays[a, v]
+                    k, cand = active[a], np.full(V, -1)
+                    cand[v] = c
+                    kf.update(k, z, R)
+                    last[k], last_cand[k] = fi, cand
+                    used[v][c] += 1
+                    updated[a] = True
+                    store(int(f), int(k), z, R, 0.0, cand)
         # Lost (or not yet started) tracks take the pairings of the candidates left over, and
         # so do shadows: tracks left without a measurement next to a track that got one
         # (two tracks on one fish, alternating over its detections, while another fish

@@ -313,6 +313,36 @@ def test_fish_merged_in_one_view_are_smoothed_around_their_blob(stereo_group):
     assert np.median(err[True]) < 0.6 * np.median(err[False])
 
 
+def test_a_single_view_ray_comes_only_from_a_detection_no_other_track_explains(stereo_group):
+    # Fish b swims past fish a, 40 mm deeper for the top camera, hidden in both views while
+    # it passes: a's top detection lies on b's prediction, but it is a's; a ray through it
+    # would hold b on a's line of sight. Later the front view alone loses b, and b's own top
+    # detection carries it (a ray).
+    t = np.arange(80, dtype=float)
+    a = np.stack([0.0 * t, 0.0 * t, 560 + 0 * t], axis=1)
+    b = np.stack([-40 + 1.0 * t, 0.0 * t, 600 + 0 * t], axis=1)
+    paths = {0: a, 1: b}
+    hidden, front_lost = range(32, 45), range(58, 66)
+    det = _points_to_detections(
+        stereo_group, paths, {("top", 1): hidden, ("front", 1): [*hidden, *front_lost]}
+    )
+    linked = link3d(stereo_group, det, n_fish=2, fps=30.0)
+    rays = linked[linked["n_views"] == 1]
+    for v in stereo_group.names:
+        key = linked[["frame", f"u_{v}", f"v_{v}"]].dropna()
+        n = key.groupby(["frame", f"u_{v}", f"v_{v}"])["frame"].transform("size")
+        ray_keys = rays[["frame", f"u_{v}", f"v_{v}"]].dropna()
+        assert (n.loc[ray_keys.index] == 1).all(), f"a ray through a shared {v} detection"
+    assert not rays["frame"].isin(hidden).any()
+    assert rays["frame"].isin(front_lost).sum() >= 6  # b's own top detection: a ray
+    gt = pd.concat(
+        [pd.DataFrame({"frame": t.astype(int), "id": i, "x": P[:, 0], "y": P[:, 1], "z": P[:, 2]})
+         for i, P in paths.items()]
+    )  # fmt: skip
+    m = evaluate(fuse(stereo_group, det, n_fish=2, fps=30.0), gt, threshold=5.0)
+    assert m["num_switches"] == 0 and m["mota"] > 0.97
+
+
 def test_a_shadow_track_leaves_its_neighbour_for_the_untracked_fish(stereo_group):
     t = np.arange(70, dtype=float)
     a = np.stack([0.0 * t, 0.0 * t, 560 + 0 * t], axis=1)  # fish a stays put
