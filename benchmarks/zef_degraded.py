@@ -15,6 +15,7 @@ Then ``zf3d.fuse3d.fuse`` (default parameters) and py-motmetrics at 5 mm, the be
 Usage::
 
     python benchmarks/zef_degraded.py [--noise 2] [--drop 0.1] [--merge-px 60] [--seed 0]
+        [--seeds 0-9] [--breakdown]
 """
 
 from __future__ import annotations
@@ -142,6 +143,14 @@ def miss_breakdown(res: pd.DataFrame, gt: pd.DataFrame, merged: dict, threshold:
     return out
 
 
+def _parse_seeds(text: str) -> list[int]:
+    """``0-9`` or ``0,3,5`` as a list of ints (ValueError otherwise)."""
+    if "-" in text:
+        lo, hi = (int(x) for x in text.split("-"))
+        return list(range(lo, hi + 1))
+    return [int(x) for x in text.split(",")]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--noise", type=float, default=2.0, help="px")
@@ -150,6 +159,11 @@ def main() -> None:
         "--merge-px", type=float, default=60.0, help="merge occluded detections closer than this"
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--seeds",
+        help="several degradation seeds, e.g. 0-9 or 0,3,5 (overrides --seed): a row per "
+        "seed and the means; a single run's IDF1 moves by 0.1-0.2 with single decisions",
+    )
     ap.add_argument("--params", default="{}", help="fuse3d parameters, JSON")
     ap.add_argument("--sequences", nargs="*", help="only these (e.g. 02)")
     ap.add_argument(
@@ -158,6 +172,10 @@ def main() -> None:
         help="also tabulate the degraded runs' misses by the views in which the fish was merged",
     )
     a = ap.parse_args()
+    try:
+        seeds = _parse_seeds(a.seeds) if a.seeds else [a.seed]
+    except ValueError:
+        raise SystemExit(f"--seeds {a.seeds!r}: use a range (0-9) or a list (0,3,5)") from None
     sys.path.insert(0, str(REPO))
     logging.disable(logging.INFO)
     from zf3d.evaluate import evaluate
@@ -170,13 +188,14 @@ def main() -> None:
         raise SystemExit(f"{DATA} is absent")
     lines = [
         f"3D-ZeF, 5 mm threshold, {time.strftime('%Y-%m-%d')}; degraded = noise {a.noise} px, "
-        f"{100 * a.drop:.0f} % dropped, occluded detections within {a.merge_px} px merged, seed {a.seed}, "
+        f"{100 * a.drop:.0f} % dropped, occluded detections within {a.merge_px} px merged, seeds {a.seeds or a.seed}, "
         f"fuse3d {a.params}",
         "",
         "| sequence | detections | MOTA | IDF1 | ID switches | MOTP (mm) | MT | ML | s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     extra: list[str] = []
+    scores: dict[str, list] = {}
     with tempfile.TemporaryDirectory() as tmp:
         seqs = sorted(p for p in DATA.iterdir() if (p / "gt.txt").is_file())
         for seq in [p for p in seqs if not a.sequences or p.name in a.sequences]:
@@ -184,8 +203,8 @@ def main() -> None:
             group = read_calibration(exp / "calibration.yaml")
             gt = pd.read_csv(exp / "gt" / "tracks3d.csv")
             n_fish = int(gt["id"].nunique())
-            for label in ("clean", "degraded"):
-                rng = np.random.default_rng(a.seed)
+            for label, seed in [("clean", seeds[0])] + [("degraded", s) for s in seeds]:
+                rng = np.random.default_rng(seed)
                 tracks, merged = {}, {}
                 for v in group.names:
                     det = pd.read_csv(exp / "detections" / f"{v}.csv")
@@ -202,6 +221,12 @@ def main() -> None:
                 res = fuse(group, tracks, n_fish, 60.0, json.loads(a.params))
                 dt = time.perf_counter() - t0
                 m = evaluate(res, gt, 5.0)
+                if label == "degraded":
+                    scores.setdefault(seq.name, []).append(
+                        (m["mota"], m["idf1"], m["num_switches"])
+                    )
+                    if len(seeds) > 1:
+                        label = f"degraded, seed {seed}"
                 lines.append(
                     f"| {seq.name} | {label} | {m['mota']:.3f} | {m['idf1']:.3f} | {m['num_switches']} "
                     f"| {m['motp']:.2f} | {m['mostly_tracked']} | {m['mostly_lost']} | {dt:.0f} |"
@@ -209,9 +234,22 @@ def main() -> None:
                 print(lines[-1], file=sys.stderr, flush=True)
                 if merged:
                     for cat, n, miss, med, p90 in miss_breakdown(res, gt, merged, 5.0):
-                        extra.append(
-                            f"| {seq.name} | {cat} | {n} | {miss} | {med:.2f} | {p90:.2f} |"
-                        )
+                        name = f"{seq.name}, seed {seed}" if len(seeds) > 1 else seq.name
+                        extra.append(f"| {name} | {cat} | {n} | {miss} | {med:.2f} | {p90:.2f} |")
+    if len(seeds) > 1:
+        lines += [
+            "",
+            "| sequence | degraded runs | MOTA (mean) | IDF1 (mean) | ID switches (mean) "
+            "| runs with MOTA and IDF1 >= 0.95 |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, sc in scores.items():
+            x = np.array(sc)
+            both = int(((x[:, 0] >= 0.95) & (x[:, 1] >= 0.95)).sum())
+            lines.append(
+                f"| {name} | {len(x)} | {x[:, 0].mean():.3f} | {x[:, 1].mean():.3f} "
+                f"| {x[:, 2].mean():.1f} | {both} |"
+            )
     if extra:
         lines += [
             "",
