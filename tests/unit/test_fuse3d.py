@@ -104,6 +104,24 @@ def test_a_view_losing_a_fish_leaves_a_gap_the_smoother_bridges(stereo_group):
     assert m["num_switches"] == 0 and m["mota"] > 0.99
 
 
+def test_single_view_auto_takes_rays_from_detections_not_from_2d_tracks(stereo_group):
+    gt, tracks = _scene(stereo_group)
+    top = tracks["top"]
+    drop = (top["frame"].between(40, 49)) & (top["id"] == top["id"].iloc[0])
+    linked2d = {**tracks, "top": top[~drop]}
+    unlinked = {v: t.assign(id=-1) for v, t in linked2d.items()}
+    n_rays = {}
+    for name, views in (("2d", linked2d), ("detections", unlinked)):
+        for sv in ("auto", True, False):
+            linked = link3d(stereo_group, views, n_fish=4, fps=30.0, params={"single_view": sv})
+            n_rays[name, sv] = int((linked["n_views"] == 1).sum())
+    assert n_rays["2d", "auto"] == n_rays["2d", False] == 0 and n_rays["2d", True] >= 5
+    assert n_rays["detections", "auto"] == n_rays["detections", True] >= 5
+    assert n_rays["detections", False] == 0
+    with pytest.raises(Zf3dError, match="single_view"):
+        link3d(stereo_group, linked2d, n_fish=4, fps=30.0, params={"single_view": "yes"})
+
+
 def test_fused_covariance_is_long_along_the_ray_where_one_view_saw_the_fish(stereo_group):
     gt, tracks = _scene(stereo_group)
     top = tracks["top"]
